@@ -1,0 +1,10 @@
+#!/usr/bin/env bash
+# The test command (README and CI run exactly this): provisions what the tests need on a fresh
+# machine, starts a throwaway Postgres, then runs the lints and the whole test suite.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+scripts/provision.sh
+source scripts/postgres.sh
+cargo fmt --check
+cargo clippy --all-targets --quiet -- -D warnings
+cargo test --all-targets

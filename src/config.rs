@@ -1,0 +1,1 @@
+//! Service configuration: flags and environment of `serve`, `worker` and `migrate`.

@@ -1,0 +1,1 @@
+//! `dashpose eval`: pair files → pipeline modes → AUC tables.

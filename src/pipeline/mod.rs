@@ -1,0 +1,1 @@
+//! Synchronous compute: features per frame, matching, pair estimation.

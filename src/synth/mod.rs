@@ -1,0 +1,1 @@
+//! `dashpose synth`: deterministic synthetic dashcam sequences with exact ground truth.
