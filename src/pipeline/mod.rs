@@ -1,1 +1,229 @@
-//! Synchronous compute: features per frame, matching, pair estimation.
+//! Synchronous compute, one pair of frames at a time. Knows nothing of tokio, sqlx or axum: the
+//! worker calls it on its own compute threads, `dashpose eval` calls it directly.
+//!
+//! ```text
+//! frame ─► FeatureExtractor (sift | learned) ─► Features ──┐
+//! frame ─► FeatureExtractor ──────────────────► Features ──┴─► matcher ─► estimator ─► PairEstimate
+//!                                       (prior from the regressor, when one exists, feeds both)
+//! ```
+//!
+//! Which stages run is a [`Mode`], the paper's ablations (Table III). A mode whose model has not
+//! landed is an error ([`PipelineError::ModeUnavailable`]), never a silent fallback.
+
+pub mod estimate;
+pub mod features;
+pub mod image_io;
+pub mod matching;
+pub mod timings;
+
+use std::fmt;
+use std::str::FromStr;
+
+use image::GrayImage;
+
+pub use estimate::PairEstimate;
+pub use features::{FeatureExtractor, Features, Keypoint};
+pub use matching::{Match, MatchOptions};
+pub use timings::StageTimings;
+
+use crate::geometry::{Intrinsics, RansacOptions};
+
+/// Errors of the compute pipeline. `is_retryable` tells the queue whether another attempt may help.
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error("pipeline mode `{mode}` is not available yet: {reason}")]
+    ModeUnavailable { mode: String, reason: String },
+    #[error("unknown {what} `{value}` (expected one of: {expected})")]
+    UnknownChoice { what: &'static str, value: String, expected: &'static str },
+    #[error("cannot read image {path}: {source}")]
+    ImageRead { path: String, source: image::ImageError },
+    #[error("image {path} is {width}x{height}; at least {min}x{min} pixels are needed")]
+    ImageTooSmall { path: String, width: u32, height: u32, min: u32 },
+    #[error("stored features are corrupt: {0}")]
+    CorruptFeatures(String),
+    #[error("feature extraction failed: {0}")]
+    Extraction(String),
+}
+
+impl PipelineError {
+    /// Only environmental failures are worth retrying; bad input fails the same way every time.
+    pub fn is_retryable(&self) -> bool {
+        false
+    }
+}
+
+/// The pipeline's stages, as the paper's ablations (Table III).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// 0: the regressed motion prior is the answer.
+    Regressor,
+    /// 1: matcher without prior + RANSAC (until the learned matcher lands: mutual NN + ratio).
+    Ransac,
+    /// 2: matcher with epipolar-line encoding + RANSAC.
+    EpiRansac,
+    /// 3: matcher without prior + prior-aware hypothesis scorer.
+    PriorScorer,
+    /// 4: the full pipeline.
+    Full,
+}
+
+impl Mode {
+    pub const NAMES: &'static str = "regressor, ransac, epi-ransac, prior-scorer, full";
+
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Mode::Regressor => "regressor",
+            Mode::Ransac => "ransac",
+            Mode::EpiRansac => "epi-ransac",
+            Mode::PriorScorer => "prior-scorer",
+            Mode::Full => "full",
+        }
+    }
+}
+
+impl FromStr for Mode {
+    type Err = PipelineError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(match s {
+            "regressor" => Mode::Regressor,
+            "ransac" => Mode::Ransac,
+            "epi-ransac" => Mode::EpiRansac,
+            "prior-scorer" => Mode::PriorScorer,
+            "full" => Mode::Full,
+            _ => {
+                return Err(PipelineError::UnknownChoice {
+                    what: "mode",
+                    value: s.to_string(),
+                    expected: Mode::NAMES,
+                })
+            }
+        })
+    }
+}
+
+impl fmt::Display for Mode {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// Which feature stage runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FeatureKind {
+    Sift,
+    Learned,
+}
+
+impl FeatureKind {
+    pub const NAMES: &'static str = "sift, learned";
+
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            FeatureKind::Sift => "sift",
+            FeatureKind::Learned => "learned",
+        }
+    }
+}
+
+impl FromStr for FeatureKind {
+    type Err = PipelineError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "sift" => Ok(FeatureKind::Sift),
+            "learned" => Ok(FeatureKind::Learned),
+            _ => Err(PipelineError::UnknownChoice {
+                what: "feature stage",
+                value: s.to_string(),
+                expected: FeatureKind::NAMES,
+            }),
+        }
+    }
+}
+
+impl fmt::Display for FeatureKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// Keypoint budget per frame: enough for ~1000 inliers on KITTI, as the peer's 4000 SIFT budget.
+pub const DEFAULT_MAX_KEYPOINTS: usize = 4000;
+
+/// Everything that decides what one pipeline instance computes.
+#[derive(Debug, Clone)]
+pub struct PipelineConfig {
+    pub mode: Mode,
+    pub features: FeatureKind,
+    pub max_keypoints: usize,
+    pub matching: MatchOptions,
+    pub ransac: RansacOptions,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        Self {
+            mode: Mode::Ransac,
+            features: FeatureKind::Sift,
+            max_keypoints: DEFAULT_MAX_KEYPOINTS,
+            matching: MatchOptions::default(),
+            ransac: RansacOptions::default(),
+        }
+    }
+}
+
+/// One pipeline instance, owned by one compute thread (extractors may hold ONNX sessions).
+pub struct Pipeline {
+    config: PipelineConfig,
+    extractor: Box<dyn FeatureExtractor>,
+}
+
+impl Pipeline {
+    /// Builds the stages the config asks for; a stage that does not exist yet is an error.
+    pub fn new(config: PipelineConfig) -> Result<Self, PipelineError> {
+        match config.mode {
+            Mode::Ransac => {}
+            other => {
+                return Err(PipelineError::ModeUnavailable {
+                    mode: other.to_string(),
+                    reason: "its learned models have not landed (see README, Status)".into(),
+                })
+            }
+        }
+        let extractor = new_extractor(config.features, config.max_keypoints)?;
+        Ok(Self { config, extractor })
+    }
+
+    pub fn config(&self) -> &PipelineConfig {
+        &self.config
+    }
+
+    /// Features of one frame, with the stage's milliseconds.
+    pub fn extract(&mut self, image: &GrayImage) -> Result<(Features, StageTimings), PipelineError> {
+        let mut timings = StageTimings::default();
+        let features = timings.time("features", || self.extractor.extract(image))?;
+        Ok((features, timings))
+    }
+
+    /// Relative pose `T_b_a` of one pair from stored features. Never fails: a pair without a
+    /// pose carries the reason in `failure`.
+    pub fn estimate_pair(
+        &mut self,
+        a: &Features,
+        b: &Features,
+        k_a: &Intrinsics,
+        k_b: &Intrinsics,
+    ) -> PairEstimate {
+        estimate::estimate_pair(&self.config, a, b, k_a, k_b)
+    }
+}
+
+fn new_extractor(
+    kind: FeatureKind,
+    max_keypoints: usize,
+) -> Result<Box<dyn FeatureExtractor>, PipelineError> {
+    let _ = max_keypoints;
+    Err(PipelineError::ModeUnavailable {
+        mode: format!("features={kind}"),
+        reason: "no feature extractor has landed yet".into(),
+    })
+}

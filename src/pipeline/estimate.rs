@@ -1,0 +1,77 @@
+//! Pair estimation for the modes that exist: match the two frames' features, then robustly
+//! estimate `T_b_a` with the geometry core's RANSAC. The result carries everything the service
+//! stores and serves for a pair (pose, matches, inlier flags, timings) and, when no pose could be
+//! found, the reason.
+
+use nalgebra::Point2;
+
+use super::features::Features;
+use super::matching::{match_mutual_nearest, Match};
+use super::timings::StageTimings;
+use super::PipelineConfig;
+use crate::geometry::{estimate_relative_pose, Intrinsics, RelativePose};
+
+/// Fewest inliers for a pose to be reported at all; below this the pose is noise. Five fit any
+/// minimal sample exactly, so a few more are needed to mean anything.
+pub const MIN_INLIERS: usize = 15;
+
+/// The outcome of one pair.
+#[derive(Debug, Clone, Default)]
+pub struct PairEstimate {
+    /// `T_b_a` with unit translation; `None` when the pair failed (see `failure`).
+    pub pose: Option<RelativePose>,
+    /// The motion prior, once a regressor exists.
+    pub prior: Option<RelativePose>,
+    pub matches: Vec<Match>,
+    /// One flag per match: inlier of the returned pose.
+    pub inliers: Vec<bool>,
+    pub num_inliers: usize,
+    /// In [0, 1]; inlier ratio until the learned scorer supplies its own confidence.
+    pub confidence: f64,
+    pub failure: Option<String>,
+    pub timings: StageTimings,
+}
+
+/// Matches `a` against `b` and estimates the pose; never panics on degenerate input.
+pub fn estimate_pair(
+    config: &PipelineConfig,
+    a: &Features,
+    b: &Features,
+    k_a: &Intrinsics,
+    k_b: &Intrinsics,
+) -> PairEstimate {
+    let mut out = PairEstimate::default();
+    out.matches = out
+        .timings
+        .time("matching", || match_mutual_nearest(a, b, &config.matching));
+    out.inliers = vec![false; out.matches.len()];
+    let (points_a, points_b): (Vec<Point2<f64>>, Vec<Point2<f64>>) = out
+        .matches
+        .iter()
+        .map(|m| {
+            let (ka, kb) = (&a.keypoints[m.a as usize], &b.keypoints[m.b as usize]);
+            (Point2::new(ka.x as f64, ka.y as f64), Point2::new(kb.x as f64, kb.y as f64))
+        })
+        .unzip();
+    let report = out.timings.time("ransac", || {
+        estimate_relative_pose(&points_a, &points_b, k_a, k_b, &config.ransac)
+    });
+    match report {
+        Ok(report) if report.num_inliers >= MIN_INLIERS => {
+            out.pose = Some(report.pose);
+            out.num_inliers = report.num_inliers;
+            out.confidence = report.num_inliers as f64 / out.matches.len().max(1) as f64;
+            out.inliers = report.inliers;
+        }
+        Ok(report) => {
+            out.num_inliers = report.num_inliers;
+            out.failure = Some(format!(
+                "only {} inliers among {} matches (need {MIN_INLIERS})",
+                report.num_inliers,
+                out.matches.len()
+            ));
+        }
+        Err(err) => out.failure = Some(err.to_string()),
+    }
+    out
+}
