@@ -1,6 +1,6 @@
 //! Postgres backend, the scale-out engine: many worker processes on many machines claim with
 //! `FOR UPDATE SKIP LOCKED` (claimers never wait on each other's rows) and are woken by
-//! `LISTEN/NOTIFY` on [`CHANNEL`], sent in the transaction that enqueues (delivered on commit).
+//! `LISTEN/NOTIFY` on the schema's channel ([`CHANNEL_PREFIX`]), sent in the transaction that enqueues (delivered on commit).
 
 use std::sync::{Arc, OnceLock};
 use std::time::Duration;
@@ -12,13 +12,15 @@ use tokio::sync::Notify;
 use super::shared::{shared_sql, task_columns};
 use super::{StoreError, ACQUIRE_TIMEOUT};
 
-/// The NOTIFY channel for "tasks were enqueued".
-pub const CHANNEL: &str = "dashpose_tasks";
+/// Prefix of the NOTIFY channel for "tasks were enqueued"; the schema name follows, because
+/// channels are per database and deployments (or test runs) may share one in separate schemas.
+pub const CHANNEL_PREFIX: &str = "dashpose_tasks_";
 /// Pause before the listener tries again after losing its connection.
 const LISTENER_RETRY: Duration = Duration::from_secs(1);
 
 pub(super) struct PostgresBackend {
     pool: PgPool,
+    channel: String,
     /// The background task forwarding notifications to the store's wake-up, started on first use.
     listener: OnceLock<tokio::task::JoinHandle<()>>,
 }
@@ -44,8 +46,14 @@ impl PostgresBackend {
             .connect_with(options)
             .await
             .map_err(connect)?;
+        let schema: String = sqlx::query_scalar("SELECT current_schema()")
+            .fetch_one(&pool)
+            .await
+            .map_err(connect)?;
+        let channel = format!("{CHANNEL_PREFIX}{schema}");
         Ok(Self {
             pool,
+            channel,
             listener: OnceLock::new(),
         })
     }
@@ -64,11 +72,12 @@ impl PostgresBackend {
         self.listener.get_or_init(|| {
             let pool = self.pool.clone();
             let wake = Arc::clone(wake);
+            let channel = self.channel.clone();
             tokio::spawn(async move {
                 loop {
                     let listener = async {
                         let mut listener = PgListener::connect_with(&pool).await?;
-                        listener.listen(CHANNEL).await?;
+                        listener.listen(&channel).await?;
                         loop {
                             listener.recv().await?;
                             wake.notify_waiters();
@@ -98,10 +107,11 @@ impl PostgresBackend {
     }
 
     async fn notify_enqueued(
+        &self,
         tx: &mut sqlx::Transaction<'static, sqlx::Postgres>,
     ) -> Result<(), sqlx::Error> {
         sqlx::query("SELECT pg_notify($1, '')")
-            .bind(CHANNEL)
+            .bind(&self.channel)
             .execute(&mut **tx)
             .await?;
         Ok(())

@@ -4,7 +4,7 @@
 //! them); columns use only types both databases map the same way (uuid, i64, text, JSON).
 //!
 //! Each backend supplies: `pool`, `begin_write()` (a transaction that already holds the write
-//! lock on SQLite, a plain one on Postgres), `CLAIM_SQL`, `notify_enqueued(tx)` and
+//! lock on SQLite, a plain one on Postgres), `CLAIM_SQL`, `notify_enqueued(&self, tx)` and
 //! `db(op)` (wraps a driver error with the operation name and its retryability).
 
 use sqlx::types::Json;
@@ -328,7 +328,7 @@ macro_rules! shared_sql {
                 .map_err(Self::db(OP))?;
                 let prepare = NewTask { kind: TaskKind::Prepare, payload: prepare_payload.clone() };
                 Self::insert_task(&mut tx, task_id, job_id, &prepare, max_attempts, now).await?;
-                Self::notify_enqueued(&mut tx).await.map_err(Self::db(OP))?;
+                self.notify_enqueued(&mut tx).await.map_err(Self::db(OP))?;
                 tx.commit().await.map_err(Self::db(OP))?;
                 Ok(CreatedClip { clip: clip_from_row(clip_row)?, job: job_from_row(job)?, created: true })
             }
@@ -717,7 +717,7 @@ macro_rules! shared_sql {
                 let finalize_enqueued = !job_succeeded
                     && Self::enqueue_finalize_if_idle(&mut tx, lease.job_id, now).await?;
                 if enqueued || finalize_enqueued {
-                    Self::notify_enqueued(&mut tx).await.map_err(Self::db(OP))?;
+                    self.notify_enqueued(&mut tx).await.map_err(Self::db(OP))?;
                 }
                 tx.commit().await.map_err(Self::db(OP))?;
                 Ok(CompleteOutcome::Completed { pairs_inserted, finalize_enqueued, job_succeeded })
@@ -759,7 +759,7 @@ macro_rules! shared_sql {
                     }
                     Some((state, run_after)) => match parse::<TaskState>("task state", &state)? {
                         TaskState::Queued => {
-                            Self::notify_enqueued(&mut tx).await.map_err(Self::db(OP))?;
+                            self.notify_enqueued(&mut tx).await.map_err(Self::db(OP))?;
                             FailOutcome::Requeued { run_after: UnixMillis(run_after) }
                         }
                         _ => {
@@ -778,7 +778,7 @@ macro_rules! shared_sql {
                 let mut tx = self.begin_write().await.map_err(Self::db(OP))?;
                 let released = Self::finish_leased(&mut tx, lease, REQUEUE_IF_HELD, now).await?.is_some();
                 if released {
-                    Self::notify_enqueued(&mut tx).await.map_err(Self::db(OP))?;
+                    self.notify_enqueued(&mut tx).await.map_err(Self::db(OP))?;
                 }
                 tx.commit().await.map_err(Self::db(OP))?;
                 Ok(released)
@@ -825,7 +825,7 @@ macro_rules! shared_sql {
                     .map_err(Self::db(OP))?;
                     match state.as_deref().map(|s| parse::<TaskState>("task state", s)).transpose()? {
                         Some(TaskState::Queued) => {
-                            Self::notify_enqueued(&mut tx).await.map_err(Self::db(OP))?;
+                            self.notify_enqueued(&mut tx).await.map_err(Self::db(OP))?;
                             outcome.requeued += 1;
                         }
                         Some(_) => {
@@ -924,7 +924,7 @@ macro_rules! shared_sql {
                 .await
                 .map_err(Self::db(OP))?;
                 Self::enqueue_finalize_if_idle(&mut tx, id, now).await?;
-                Self::notify_enqueued(&mut tx).await.map_err(Self::db(OP))?;
+                self.notify_enqueued(&mut tx).await.map_err(Self::db(OP))?;
                 tx.commit().await.map_err(Self::db(OP))?;
                 Ok(job)
             }

@@ -63,6 +63,7 @@ impl SqliteBackend {
     }
 
     async fn notify_enqueued(
+        &self,
         _tx: &mut sqlx::Transaction<'static, sqlx::Sqlite>,
     ) -> Result<(), sqlx::Error> {
         Ok(())
