@@ -1,10 +1,65 @@
-//! `dashpose eval`: not built yet; the command exists so the CLI shape is fixed.
+//! `dashpose eval --sequence DIR [--pairs FILE] [--mode MODE] [--features KIND] [--limit N] [--json]`:
+//! the paper's AUC@5/10/20 table for one pipeline mode on a sequence with ground truth.
 
+use std::path::PathBuf;
 use std::process::ExitCode;
 
-#[derive(Debug, clap::Args)]
-pub struct Args {}
+use anyhow::Context;
 
-pub fn run(_args: Args) -> anyhow::Result<ExitCode> {
-    anyhow::bail!("`dashpose eval` is not available yet")
+use crate::eval::{evaluate, format_table, EvalOptions};
+use crate::pipeline::{FeatureKind, Mode, PipelineConfig};
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Sequence folder with images/, calib.txt and a pairs file.
+    #[arg(long)]
+    sequence: PathBuf,
+    /// Pairs file (default: SEQ/pairs_gap5-13.txt); the shared or SuperGlue format.
+    #[arg(long)]
+    pairs: Option<PathBuf>,
+    /// Pipeline mode (paper Table III): regressor, ransac, epi-ransac, prior-scorer, full.
+    #[arg(long, default_value = "ransac")]
+    mode: String,
+    /// Feature stage: sift or learned.
+    #[arg(long, default_value = "sift")]
+    features: String,
+    /// Evaluate only the first N pairs (0 = all).
+    #[arg(long, default_value_t = 0)]
+    limit: usize,
+    /// RANSAC seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Print one JSON object instead of the table.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    let mut config = PipelineConfig {
+        mode: args.mode.parse::<Mode>()?,
+        features: args.features.parse::<FeatureKind>()?,
+        ..PipelineConfig::default()
+    };
+    config.ransac.seed = args.seed;
+    let options = EvalOptions {
+        sequence: args.sequence,
+        pairs_file: args.pairs,
+        limit: args.limit,
+    };
+    let bar = indicatif::ProgressBar::new(0).with_style(
+        indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} pairs {eta}")
+            .context("progress template")?,
+    );
+    bar.set_prefix("eval");
+    let report = evaluate(&options, config, |done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    })?;
+    bar.finish_and_clear();
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        print!("{}", format_table(&report));
+    }
+    Ok(ExitCode::SUCCESS)
 }

@@ -10,6 +10,7 @@ mod estimate;
 mod eval;
 mod migrate;
 mod openapi;
+mod parse;
 mod relpose;
 mod serve;
 mod synth;
@@ -19,7 +20,11 @@ mod worker;
 pub const EXIT_BAD_INPUT: u8 = 2;
 
 #[derive(Debug, Parser)]
-#[command(name = "dashpose", version, about = "Dashcam clips in, accurate camera poses out")]
+#[command(
+    name = "dashpose",
+    version,
+    about = "Dashcam clips in, accurate camera poses out"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,

@@ -1,1 +1,301 @@
-//! `dashpose eval`: pair files → pipeline modes → AUC tables.
+//! `dashpose eval`: score a pipeline mode on a sequence with ground truth, exactly as the paper's
+//! protocol (see `geometry::auc`): per pair the error is max(rotation, translation-direction
+//! angle), failures count as infinite, AUC@5/10/20 by SuperGlue's trapezoid.
+//!
+//! ```text
+//! SEQ/{calib.txt, pairs file} ─► frames named by the pairs ─► Pipeline::extract (once per frame)
+//!                            ─► Pipeline::estimate_pair per pair ─► errors ─► AUC + stage medians
+//! ```
+//! Uses `pipeline`, `geometry` and `dataset`; knows nothing of the service.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use crate::dataset::{self, DatasetError, PairRecord};
+use crate::geometry::{pose_auc, Intrinsics};
+use crate::pipeline::{image_io, Features, Pipeline, PipelineConfig, PipelineError, StageTimings};
+
+/// The protocol's AUC thresholds, degrees.
+pub const AUC_THRESHOLDS_DEG: [f64; 3] = [5.0, 10.0, 20.0];
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    #[error(transparent)]
+    Pipeline(#[from] PipelineError),
+    #[error("{0} is not a sequence folder: {1}")]
+    NotASequence(PathBuf, String),
+    #[error("pair {line} names frame {name}, which is not in {dir}")]
+    MissingFrame {
+        line: usize,
+        name: String,
+        dir: PathBuf,
+    },
+}
+
+/// What to evaluate.
+#[derive(Debug, Clone)]
+pub struct EvalOptions {
+    pub sequence: PathBuf,
+    /// Pair file; default `SEQ/pairs_gap5-13.txt`.
+    pub pairs_file: Option<PathBuf>,
+    /// Evaluate only the first N pairs (0 = all).
+    pub limit: usize,
+}
+
+/// One evaluated pair.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PairOutcome {
+    pub name_a: String,
+    pub name_b: String,
+    /// max(rotation, translation) error in degrees; `null` in JSON (infinite) for a failure.
+    pub err_deg: Option<f64>,
+    pub rot_err_deg: Option<f64>,
+    pub trans_err_deg: Option<f64>,
+    pub matches: usize,
+    pub inliers: usize,
+    pub failure: Option<String>,
+    /// Milliseconds per stage for this pair; `features` counts both frames' extraction.
+    pub ms: HashMap<String, f64>,
+}
+
+/// The report `dashpose eval --json` prints.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct EvalReport {
+    pub mode: String,
+    pub features: String,
+    pub sequence: String,
+    pub auc5: f64,
+    pub auc10: f64,
+    pub auc20: f64,
+    pub pairs: usize,
+    pub failures: usize,
+    /// Median of the pair errors, failures counted as infinite (`null` if more than half failed).
+    pub median_err_deg: Option<f64>,
+    /// Median milliseconds per pair of each stage, plus `total`.
+    pub ms_per_pair: HashMap<String, f64>,
+    pub per_pair: Vec<PairOutcome>,
+}
+
+/// Runs the evaluation; `progress` is called after each pair with (done, total).
+pub fn evaluate(
+    options: &EvalOptions,
+    config: PipelineConfig,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<EvalReport, EvalError> {
+    let seq = &options.sequence;
+    if !seq.join("images").is_dir() {
+        return Err(EvalError::NotASequence(
+            seq.clone(),
+            "no images/ folder".into(),
+        ));
+    }
+    let pairs_path = options
+        .pairs_file
+        .clone()
+        .unwrap_or_else(|| seq.join(dataset::DEFAULT_PAIRS_FILE));
+    let mut pairs = dataset::read_pairs(&pairs_path)?;
+    if options.limit > 0 {
+        pairs.truncate(options.limit);
+    }
+    // calib.txt is required unless every pair carries its own intrinsics (SuperGlue format).
+    let calib = if pairs.iter().all(|p| p.intrinsics.is_some()) {
+        None
+    } else {
+        Some(dataset::read_calib(&seq.join("calib.txt"))?.intrinsics)
+    };
+    check_frames_exist(seq, &pairs)?;
+
+    let (mode, features) = (config.mode.to_string(), config.features.to_string());
+    let mut pipeline = Pipeline::new(config)?;
+    let mut cache: HashMap<String, (Features, StageTimings)> = HashMap::new();
+    let mut per_pair = Vec::with_capacity(pairs.len());
+    for (i, pair) in pairs.iter().enumerate() {
+        for name in [&pair.name_a, &pair.name_b] {
+            if !cache.contains_key(name) {
+                let image = image_io::load_gray(&seq.join("images").join(name))?;
+                cache.insert(name.clone(), pipeline.extract(&image)?);
+            }
+        }
+        let (k_a, k_b) = pair_intrinsics(pair, calib);
+        let (fa, ta) = &cache[&pair.name_a];
+        let (fb, tb) = &cache[&pair.name_b];
+        let estimate = pipeline.estimate_pair(fa, fb, &k_a, &k_b);
+        let mut timings = ta.clone();
+        timings.merge(tb);
+        timings.merge(&estimate.timings);
+        let error = estimate.pose.map(|p| p.error_against(&pair.b_from_a));
+        let mut ms: HashMap<String, f64> = timings.stages.iter().cloned().collect();
+        ms.insert("total".into(), timings.total_ms());
+        per_pair.push(PairOutcome {
+            name_a: pair.name_a.clone(),
+            name_b: pair.name_b.clone(),
+            err_deg: error.map(|e| e.max_deg()),
+            rot_err_deg: error.map(|e| e.rotation_deg),
+            trans_err_deg: error.map(|e| e.translation_deg),
+            matches: estimate.matches.len(),
+            inliers: estimate.num_inliers,
+            failure: estimate.failure.clone(),
+            ms,
+        });
+        progress(i + 1, pairs.len());
+    }
+    Ok(summarize(mode, features, seq, per_pair))
+}
+
+fn pair_intrinsics(pair: &PairRecord, calib: Option<Intrinsics>) -> (Intrinsics, Intrinsics) {
+    match (pair.intrinsics, calib) {
+        (Some(k), _) => k,
+        (None, Some(k)) => (k, k),
+        (None, None) => unreachable!("calib.txt is read whenever a pair lacks intrinsics"),
+    }
+}
+
+fn check_frames_exist(seq: &Path, pairs: &[PairRecord]) -> Result<(), EvalError> {
+    let dir = seq.join("images");
+    for (i, p) in pairs.iter().enumerate() {
+        for name in [&p.name_a, &p.name_b] {
+            // Names come from a file: refuse anything that could leave images/.
+            let safe = !name.contains("..") && !Path::new(name).is_absolute();
+            if !safe || !dir.join(name).is_file() {
+                return Err(EvalError::MissingFrame {
+                    line: i + 1,
+                    name: name.clone(),
+                    dir,
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// AUCs, failures, medians from per-pair outcomes.
+pub fn summarize(
+    mode: String,
+    features: String,
+    seq: &Path,
+    per_pair: Vec<PairOutcome>,
+) -> EvalReport {
+    let errors: Vec<f64> = per_pair
+        .iter()
+        .map(|p| p.err_deg.unwrap_or(f64::INFINITY))
+        .collect();
+    let auc = pose_auc(&errors, &AUC_THRESHOLDS_DEG);
+    let mut stage_names: Vec<&String> = per_pair.iter().flat_map(|p| p.ms.keys()).collect();
+    stage_names.sort();
+    stage_names.dedup();
+    let ms_per_pair = stage_names
+        .into_iter()
+        .map(|s| {
+            let values: Vec<f64> = per_pair
+                .iter()
+                .map(|p| p.ms.get(s).copied().unwrap_or(0.0))
+                .collect();
+            (s.clone(), median(&values).unwrap_or(0.0))
+        })
+        .collect();
+    let median_err = median(&errors).filter(|m| m.is_finite());
+    EvalReport {
+        mode,
+        features,
+        sequence: seq.display().to_string(),
+        auc5: auc[0],
+        auc10: auc[1],
+        auc20: auc[2],
+        pairs: per_pair.len(),
+        failures: per_pair.iter().filter(|p| p.err_deg.is_none()).count(),
+        median_err_deg: median_err,
+        ms_per_pair,
+        per_pair,
+    }
+}
+
+/// Median (mean of the two middle values for even counts); `None` for no values.
+pub fn median(values: &[f64]) -> Option<f64> {
+    if values.is_empty() {
+        return None;
+    }
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    Some(if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    })
+}
+
+/// The human-readable table `dashpose eval` prints without `--json`.
+pub fn format_table(r: &EvalReport) -> String {
+    let mut out = format!(
+        "sequence {}  mode {}  features {}\n\
+         pairs {}  failures {}  median error {}\n\
+         AUC@5   AUC@10  AUC@20\n{:.4}  {:.4}  {:.4}\n\
+         median ms per pair:",
+        r.sequence,
+        r.mode,
+        r.features,
+        r.pairs,
+        r.failures,
+        r.median_err_deg
+            .map_or("inf".to_string(), |m| format!("{m:.3}°")),
+        r.auc5,
+        r.auc10,
+        r.auc20
+    );
+    let mut stages: Vec<_> = r.ms_per_pair.iter().collect();
+    stages.sort_by(|a, b| a.0.cmp(b.0));
+    for (stage, ms) in stages {
+        out.push_str(&format!(" {stage} {ms:.1}"));
+    }
+    out.push('\n');
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn outcome(err: Option<f64>, total: f64) -> PairOutcome {
+        PairOutcome {
+            name_a: "a".into(),
+            name_b: "b".into(),
+            err_deg: err,
+            rot_err_deg: err,
+            trans_err_deg: err,
+            matches: 0,
+            inliers: 0,
+            failure: err.is_none().then(|| "no pose".into()),
+            ms: [("total".to_string(), total)].into_iter().collect(),
+        }
+    }
+
+    #[test]
+    fn summary_counts_failures_as_infinite() {
+        let r = summarize(
+            "ransac".into(),
+            "sift".into(),
+            Path::new("seq"),
+            vec![
+                outcome(Some(1.0), 3.0),
+                outcome(Some(3.0), 5.0),
+                outcome(None, 10.0),
+            ],
+        );
+        assert_eq!((r.pairs, r.failures), (3, 1));
+        assert!(
+            (r.auc5 - 0.5).abs() < 1e-12,
+            "same curve as geometry::auc's hand example"
+        );
+        assert_eq!(r.median_err_deg, Some(3.0));
+        assert_eq!(r.ms_per_pair["total"], 5.0);
+    }
+
+    #[test]
+    fn median_of_even_and_odd() {
+        assert_eq!(median(&[3.0, 1.0, 2.0]), Some(2.0));
+        assert_eq!(median(&[4.0, 1.0, 2.0, 3.0]), Some(2.5));
+        assert_eq!(median(&[]), None);
+    }
+}

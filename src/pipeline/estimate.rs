@@ -50,7 +50,10 @@ pub fn estimate_pair(
         .iter()
         .map(|m| {
             let (ka, kb) = (&a.keypoints[m.a as usize], &b.keypoints[m.b as usize]);
-            (Point2::new(ka.x as f64, ka.y as f64), Point2::new(kb.x as f64, kb.y as f64))
+            (
+                Point2::new(ka.x as f64, ka.y as f64),
+                Point2::new(kb.x as f64, kb.y as f64),
+            )
         })
         .unzip();
     let report = out.timings.time("ransac", || {

@@ -61,7 +61,12 @@ impl Features {
             32 + 4 * (self.keypoints.len() * KEYPOINT_FLOATS + self.descriptors.len()),
         );
         out.extend_from_slice(BLOB_MAGIC);
-        for v in [self.width, self.height, self.keypoints.len() as u32, self.descriptor_dim as u32] {
+        for v in [
+            self.width,
+            self.height,
+            self.keypoints.len() as u32,
+            self.descriptor_dim as u32,
+        ] {
             out.extend_from_slice(&v.to_le_bytes());
         }
         for k in &self.keypoints {
@@ -82,8 +87,7 @@ impl Features {
             return Err(corrupt("missing DPFEAT01 header"));
         }
         let word = |i: usize| u32::from_le_bytes(bytes[8 + 4 * i..12 + 4 * i].try_into().unwrap());
-        let (width, height, count, dim) =
-            (word(0), word(1), word(2) as usize, word(3) as usize);
+        let (width, height, count, dim) = (word(0), word(1), word(2) as usize, word(3) as usize);
         let floats = count
             .checked_mul(KEYPOINT_FLOATS + dim)
             .ok_or_else(|| corrupt("counts overflow"))?;
@@ -100,11 +104,23 @@ impl Features {
             .map(|_| {
                 let mut k = [0f32; KEYPOINT_FLOATS];
                 k.iter_mut().for_each(|v| *v = values.next().unwrap_or(0.0));
-                Keypoint { x: k[0], y: k[1], score: k[2], scale: k[3], angle: k[4] }
+                Keypoint {
+                    x: k[0],
+                    y: k[1],
+                    score: k[2],
+                    scale: k[3],
+                    angle: k[4],
+                }
             })
             .collect();
         let descriptors = values.collect();
-        Ok(Features { width, height, keypoints, descriptor_dim: dim, descriptors })
+        Ok(Features {
+            width,
+            height,
+            keypoints,
+            descriptor_dim: dim,
+            descriptors,
+        })
     }
 }
 
@@ -117,8 +133,20 @@ mod tests {
             width: 64,
             height: 32,
             keypoints: vec![
-                Keypoint { x: 1.5, y: 2.5, score: 0.9, scale: 1.6, angle: 0.3 },
-                Keypoint { x: 10.0, y: 20.0, score: 0.1, scale: 3.2, angle: -1.0 },
+                Keypoint {
+                    x: 1.5,
+                    y: 2.5,
+                    score: 0.9,
+                    scale: 1.6,
+                    angle: 0.3,
+                },
+                Keypoint {
+                    x: 10.0,
+                    y: 20.0,
+                    score: 0.1,
+                    scale: 3.2,
+                    angle: -1.0,
+                },
             ],
             descriptor_dim: 3,
             descriptors: vec![0.1, 0.2, 0.3, 0.4, 0.5, 0.6],

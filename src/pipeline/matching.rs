@@ -37,7 +37,10 @@ pub struct MatchOptions {
 
 impl Default for MatchOptions {
     fn default() -> Self {
-        Self { ratio: DEFAULT_RATIO, mutual: true }
+        Self {
+            ratio: DEFAULT_RATIO,
+            mutual: true,
+        }
     }
 }
 
@@ -81,7 +84,11 @@ pub fn match_mutual_nearest(a: &Features, b: &Features, options: &MatchOptions) 
             let (d1, d2) = (distance(s1), distance(s2));
             let passes_ratio = d1 < options.ratio * d2 || options.ratio >= 1.0;
             let mutual = !options.mutual || best_a_for_b[j as usize].0 == i as u32;
-            (passes_ratio && mutual).then_some(Match { a: i as u32, b: j, distance: d1 })
+            (passes_ratio && mutual).then_some(Match {
+                a: i as u32,
+                b: j,
+                distance: d1,
+            })
         })
         .collect()
 }
@@ -123,7 +130,13 @@ mod tests {
             height: 10,
             keypoints: descs
                 .iter()
-                .map(|_| Keypoint { x: 0.0, y: 0.0, score: 1.0, scale: 0.0, angle: 0.0 })
+                .map(|_| Keypoint {
+                    x: 0.0,
+                    y: 0.0,
+                    score: 1.0,
+                    scale: 0.0,
+                    angle: 0.0,
+                })
                 .collect(),
             descriptor_dim: 2,
             descriptors: descs.iter().flatten().copied().collect(),
@@ -149,7 +162,10 @@ mod tests {
         let a = features(&[unit(0.0)]);
         let b = features(&[unit(10.0), unit(-10.5)]);
         assert!(match_mutual_nearest(&a, &b, &MatchOptions::default()).is_empty());
-        let no_ratio = MatchOptions { ratio: 1.0, mutual: true };
+        let no_ratio = MatchOptions {
+            ratio: 1.0,
+            mutual: true,
+        };
         assert_eq!(match_mutual_nearest(&a, &b, &no_ratio).len(), 1);
     }
 
@@ -158,18 +174,39 @@ mod tests {
         // A0 and A1 both prefer B0; only the closer one (A1) survives the mutual check.
         let a = features(&[unit(20.0), unit(2.0)]);
         let b = features(&[unit(0.0), unit(120.0)]);
-        let opts = MatchOptions { ratio: 1.0, mutual: true };
+        let opts = MatchOptions {
+            ratio: 1.0,
+            mutual: true,
+        };
         let m = match_mutual_nearest(&a, &b, &opts);
-        assert_eq!(m.iter().map(|m| (m.a, m.b)).collect::<Vec<_>>(), vec![(1, 0)]);
+        assert_eq!(
+            m.iter().map(|m| (m.a, m.b)).collect::<Vec<_>>(),
+            vec![(1, 0)]
+        );
     }
 
     #[test]
     fn blocks_agree_with_a_single_block() {
         // More rows than BLOCK_ROWS exercises the blocked path against brute force.
         let n = BLOCK_ROWS + 37;
-        let a = features(&(0..n).map(|i| unit(i as f32 * 360.0 / n as f32)).collect::<Vec<_>>());
-        let b = features(&(0..n).map(|i| unit(i as f32 * 360.0 / n as f32 + 0.1)).collect::<Vec<_>>());
-        let m = match_mutual_nearest(&a, &b, &MatchOptions { ratio: 1.0, mutual: true });
+        let a = features(
+            &(0..n)
+                .map(|i| unit(i as f32 * 360.0 / n as f32))
+                .collect::<Vec<_>>(),
+        );
+        let b = features(
+            &(0..n)
+                .map(|i| unit(i as f32 * 360.0 / n as f32 + 0.1))
+                .collect::<Vec<_>>(),
+        );
+        let m = match_mutual_nearest(
+            &a,
+            &b,
+            &MatchOptions {
+                ratio: 1.0,
+                mutual: true,
+            },
+        );
         assert_eq!(m.len(), n);
         assert!(m.iter().all(|m| m.a == m.b));
     }

@@ -33,7 +33,10 @@ impl StageTimings {
     }
 
     pub fn get(&self, stage: &str) -> Option<f64> {
-        self.stages.iter().find(|(name, _)| name == stage).map(|(_, ms)| *ms)
+        self.stages
+            .iter()
+            .find(|(name, _)| name == stage)
+            .map(|(_, ms)| *ms)
     }
 
     pub fn total_ms(&self) -> f64 {
@@ -51,7 +54,10 @@ mod tests {
         t.add("features", 2.0);
         t.add("ransac", 1.0);
         t.add("features", 3.0);
-        assert_eq!(t.stages, vec![("features".into(), 5.0), ("ransac".into(), 1.0)]);
+        assert_eq!(
+            t.stages,
+            vec![("features".into(), 5.0), ("ransac".into(), 1.0)]
+        );
         assert_eq!(t.total_ms(), 6.0);
     }
 }
