@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# Relative-pose accuracy of `dashpose eval` against the shared peer (OpenCV SIFT + MAGSAC++ and
+# SIFT + PoseLib) on the shared KITTI 06 pairs, clean and degraded, in ONE run so the numbers are
+# comparable. Prints a markdown table; raw JSON goes to bench/out/.
+# usage: bench/kitti_vs_peer.sh [MODE] [FEATURES]      (defaults: ransac sift)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+mode=${1:-ransac}
+features=${2:-sift}
+shared=${DASHPOSE_DATA:-../shared/data}
+seq_clean=$shared/kitti_odom_06_f000-050
+out=bench/out
+mkdir -p "$out"
+if [ ! -x bench/.venv/bin/python ]; then
+  python3 -m venv bench/.venv
+  bench/.venv/bin/pip install -q opencv-python-headless poselib numpy
+fi
+py=bench/.venv/bin/python
+[ -d "$out/kitti06_degraded/images" ] || $py ../shared/bench/degrade.py "$seq_clean" "$out/kitti06_degraded"
+cargo build --release --quiet
+echo "| sequence | method | AUC@5 | AUC@10 | AUC@20 | failures | median err (deg) | median ms/pair |"
+echo "| --- | --- | --- | --- | --- | --- | --- | --- |"
+for variant in clean degraded; do
+  seq=$seq_clean
+  [ "$variant" = degraded ] && seq=$out/kitti06_degraded
+  target/release/dashpose eval --sequence "$seq" --mode "$mode" --features "$features" --json \
+    > "$out/dashpose_${mode}_${features}_$variant.json"
+  $py ../shared/bench/peer_relpose.py "$seq" --methods sift+opencv_MAGSAC,sift+poselib \
+    > "$out/peer_$variant.json"
+  $py - "$variant" "$mode" "$features" "$out/dashpose_${mode}_${features}_$variant.json" "$out/peer_$variant.json" <<'PY'
+import json, sys
+variant, mode, features, ours, peer = sys.argv[1:]
+o = json.load(open(ours))
+print(f"| KITTI 06 {variant} | dashpose {mode} ({features}) | {o['auc5']:.4f} | {o['auc10']:.4f} | {o['auc20']:.4f} "
+      f"| {o['failures']}/{o['pairs']} | {o['median_err_deg'] if o['median_err_deg'] is None else round(o['median_err_deg'], 3)} "
+      f"| {o['ms_per_pair'].get('total', float('nan')):.1f} |")
+for name, r in json.load(open(peer)).items():
+    print(f"| KITTI 06 {variant} | peer {name} | {r['auc5']:.4f} | {r['auc10']:.4f} | {r['auc20']:.4f} | - "
+          f"| {r['median_err_deg']:.3f} | {1000 * r['median_s_per_pair_incl_2_extractions']:.1f} |")
+PY
+done
