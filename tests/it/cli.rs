@@ -1,0 +1,55 @@
+//! The command-line contracts of README.md ("Command-line contracts"), driven through the built
+//! binary: exit codes, one-line errors, JSON shapes.
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+pub fn dashpose(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_dashpose"))
+        .args(args)
+        .output()
+        .expect("the dashpose binary runs")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// The shared real data, if present; prints why a test skips when it is not.
+pub fn shared_data() -> Option<PathBuf> {
+    let dir = dashpose::dataset::shared_data_dir();
+    if dir.is_none() {
+        eprintln!("skipping: shared data not found at ../shared/data (set DASHPOSE_DATA)");
+    }
+    dir
+}
+
+#[test]
+fn eval_refuses_an_unknown_mode_with_exit_2() {
+    let o = dashpose(&["eval", "--sequence", ".", "--mode", "magic"]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = stderr(&o);
+    assert!(
+        e.contains("unknown mode `magic`") && e.contains("epi-ransac"),
+        "{e}"
+    );
+    assert_eq!(e.trim().lines().count(), 1, "one-line error: {e}");
+}
+
+#[test]
+fn eval_refuses_modes_whose_models_have_not_landed() {
+    let Some(data) = shared_data() else { return };
+    let seq = data.join("kitti_odom_06_f000-050");
+    for mode in ["regressor", "epi-ransac", "prior-scorer", "full"] {
+        let o = dashpose(&["eval", "--sequence", seq.to_str().unwrap(), "--mode", mode]);
+        assert_eq!(o.status.code(), Some(2), "mode {mode}");
+        assert!(stderr(&o).contains("not available yet"), "{}", stderr(&o));
+    }
+}
+
+#[test]
+fn eval_names_a_missing_sequence_folder() {
+    let o = dashpose(&["eval", "--sequence", "/nonexistent/seq"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("/nonexistent/seq"), "{}", stderr(&o));
+}
