@@ -14,6 +14,7 @@ pub mod estimate;
 pub mod features;
 pub mod image_io;
 pub mod matching;
+pub mod sift;
 pub mod timings;
 
 use std::fmt;
@@ -34,11 +35,23 @@ pub enum PipelineError {
     #[error("pipeline mode `{mode}` is not available yet: {reason}")]
     ModeUnavailable { mode: String, reason: String },
     #[error("unknown {what} `{value}` (expected one of: {expected})")]
-    UnknownChoice { what: &'static str, value: String, expected: &'static str },
+    UnknownChoice {
+        what: &'static str,
+        value: String,
+        expected: &'static str,
+    },
     #[error("cannot read image {path}: {source}")]
-    ImageRead { path: String, source: image::ImageError },
+    ImageRead {
+        path: String,
+        source: image::ImageError,
+    },
     #[error("image {path} is {width}x{height}; at least {min}x{min} pixels are needed")]
-    ImageTooSmall { path: String, width: u32, height: u32, min: u32 },
+    ImageTooSmall {
+        path: String,
+        width: u32,
+        height: u32,
+        min: u32,
+    },
     #[error("stored features are corrupt: {0}")]
     CorruptFeatures(String),
     #[error("feature extraction failed: {0}")]
@@ -198,7 +211,10 @@ impl Pipeline {
     }
 
     /// Features of one frame, with the stage's milliseconds.
-    pub fn extract(&mut self, image: &GrayImage) -> Result<(Features, StageTimings), PipelineError> {
+    pub fn extract(
+        &mut self,
+        image: &GrayImage,
+    ) -> Result<(Features, StageTimings), PipelineError> {
         let mut timings = StageTimings::default();
         let features = timings.time("features", || self.extractor.extract(image))?;
         Ok((features, timings))
@@ -221,9 +237,17 @@ fn new_extractor(
     kind: FeatureKind,
     max_keypoints: usize,
 ) -> Result<Box<dyn FeatureExtractor>, PipelineError> {
-    let _ = max_keypoints;
-    Err(PipelineError::ModeUnavailable {
-        mode: format!("features={kind}"),
-        reason: "no feature extractor has landed yet".into(),
-    })
+    match kind {
+        FeatureKind::Sift => {
+            let options = sift::SiftOptions {
+                max_keypoints,
+                ..Default::default()
+            };
+            Ok(Box::new(sift::SiftExtractor::new(options)?))
+        }
+        FeatureKind::Learned => Err(PipelineError::ModeUnavailable {
+            mode: format!("features={kind}"),
+            reason: "the learned extractor has not landed yet".into(),
+        }),
+    }
 }
