@@ -35,23 +35,11 @@ pub enum PipelineError {
     #[error("pipeline mode `{mode}` is not available yet: {reason}")]
     ModeUnavailable { mode: String, reason: String },
     #[error("unknown {what} `{value}` (expected one of: {expected})")]
-    UnknownChoice {
-        what: &'static str,
-        value: String,
-        expected: &'static str,
-    },
+    UnknownChoice { what: &'static str, value: String, expected: &'static str },
     #[error("cannot read image {path}: {source}")]
-    ImageRead {
-        path: String,
-        source: image::ImageError,
-    },
+    ImageRead { path: String, source: image::ImageError },
     #[error("image {path} is {width}x{height}; at least {min}x{min} pixels are needed")]
-    ImageTooSmall {
-        path: String,
-        width: u32,
-        height: u32,
-        min: u32,
-    },
+    ImageTooSmall { path: String, width: u32, height: u32, min: u32 },
     #[error("stored features are corrupt: {0}")]
     CorruptFeatures(String),
     #[error("feature extraction failed: {0}")]
@@ -211,10 +199,7 @@ impl Pipeline {
     }
 
     /// Features of one frame, with the stage's milliseconds.
-    pub fn extract(
-        &mut self,
-        image: &GrayImage,
-    ) -> Result<(Features, StageTimings), PipelineError> {
+    pub fn extract(&mut self, image: &GrayImage) -> Result<(Features, StageTimings), PipelineError> {
         let mut timings = StageTimings::default();
         let features = timings.time("features", || self.extractor.extract(image))?;
         Ok((features, timings))
@@ -239,10 +224,7 @@ fn new_extractor(
 ) -> Result<Box<dyn FeatureExtractor>, PipelineError> {
     match kind {
         FeatureKind::Sift => {
-            let options = sift::SiftOptions {
-                max_keypoints,
-                ..Default::default()
-            };
+            let options = sift::SiftOptions { max_keypoints, ..Default::default() };
             Ok(Box::new(sift::SiftExtractor::new(options)?))
         }
         FeatureKind::Learned => Err(PipelineError::ModeUnavailable {
