@@ -14,6 +14,7 @@ pub mod estimate;
 pub mod features;
 pub mod image_io;
 pub mod matching;
+pub mod sift;
 pub mod timings;
 
 use std::fmt;
@@ -236,9 +237,14 @@ fn new_extractor(
     kind: FeatureKind,
     max_keypoints: usize,
 ) -> Result<Box<dyn FeatureExtractor>, PipelineError> {
-    let _ = max_keypoints;
-    Err(PipelineError::ModeUnavailable {
-        mode: format!("features={kind}"),
-        reason: "no feature extractor has landed yet".into(),
-    })
+    match kind {
+        FeatureKind::Sift => {
+            let options = sift::SiftOptions { max_keypoints, ..Default::default() };
+            Ok(Box::new(sift::SiftExtractor::new(options)?))
+        }
+        FeatureKind::Learned => Err(PipelineError::ModeUnavailable {
+            mode: format!("features={kind}"),
+            reason: "the learned extractor has not landed yet".into(),
+        }),
+    }
 }
