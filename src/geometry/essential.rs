@@ -136,12 +136,12 @@ mod tests {
             // Any non-zero scale of E decomposes the same.
             let e = gt.essential() * rng.gen_range(-5.0..5.0);
             let poses = poses_from_essential(&e).expect("valid E");
-            // Rounding only: 1e-6° is far below any error the evaluation can see.
+            // Rounding only (acos near 1 resolves ~1e-6°): 1e-5° is far below any error the evaluation can see.
             let best = poses
                 .iter()
                 .map(|p| p.error_against(&gt).max_deg())
                 .fold(f64::MAX, f64::min);
-            assert!(best < 1e-6, "best candidate error {best}°");
+            assert!(best < 1e-5, "best candidate error {best}°");
         }
     }
 
@@ -167,7 +167,7 @@ mod tests {
             let (pose, count) =
                 pose_from_essential(&gt.essential(), &a, &b, None).expect("valid E");
             assert_eq!(count, 20);
-            assert!(pose.error_against(&gt).max_deg() < 1e-6);
+            assert!(pose.error_against(&gt).max_deg() < 1e-5);
         }
     }
 

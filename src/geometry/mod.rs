@@ -31,7 +31,10 @@ pub use auc::pose_auc;
 pub use camera::Intrinsics;
 pub use error::GeometryError;
 pub use pose::{PoseError, RelativePose};
-pub use ransac::{ConsensusKind, Hypothesis, MinimalSample, RansacOptions};
+pub use ransac::{
+    ConsensusKind, Hypothesis, MinimalSample, RansacOptions, DEFAULT_MAX_ITERATIONS,
+    DEFAULT_THRESHOLD_PX,
+};
 pub use relative::{
     estimate_relative_pose, estimate_relative_pose_with, Correspondences, EssentialModel,
     RansacReport,

@@ -308,6 +308,7 @@ pub fn estimate_relative_pose_with<C: Consensus<EssentialModel>>(
     data.sampson_distances_sq(&model.essential, &mut residuals);
     let mut inliers: Vec<bool> = residuals.iter().map(|r| *r < threshold_sq).collect();
     let mut indices: Vec<usize> = (0..data.len()).filter(|i| inliers[*i]).collect();
+    // Final polish (PoseLib's bundle step): Cauchy LM on the inliers of the RANSAC winner.
     if options.local_optimization && indices.len() > needed {
         let polish = RefineOptions {
             loss: RobustLoss::Cauchy {
@@ -374,4 +375,319 @@ fn median_parallax_px(
     let mid = d.len() / 2;
     d.select_nth_unstable_by(mid, f64::total_cmp);
     Some(d[mid])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::synthetic::{planar_scene, street_scene, SceneOptions};
+
+    fn solve(
+        p: &crate::geometry::synthetic::SyntheticProblem,
+        options: &RansacOptions,
+    ) -> Result<RansacReport, GeometryError> {
+        estimate_relative_pose(&p.points_a, &p.points_b, &p.k, &p.k, options)
+    }
+
+    #[test]
+    fn recovers_the_pose_with_sixty_percent_outliers() {
+        let scene = SceneOptions {
+            num_points: 500,
+            outlier_ratio: 0.6,
+            ..Default::default()
+        };
+        for sample in [MinimalSample::FivePoint, MinimalSample::SixPoint] {
+            for seed in 0..5 {
+                let p = street_scene(seed, &scene);
+                let options = RansacOptions {
+                    sample,
+                    seed,
+                    ..Default::default()
+                };
+                let report = solve(&p, &options).expect("a pose");
+                let err = report.pose.error_against(&p.pose_b_a);
+                // 200 inliers with 0.5 px noise and ~1 m of forward motion: rotation is pinned to
+                // hundredths of a degree, but the translation direction is the weak axis (the
+                // oracle fit on the true inliers is off by up to 0.7°, and a few captured outliers
+                // cost a few degrees more). A wrong solution is off by tens of degrees.
+                assert!(err.rotation_deg < 0.3, "{sample:?} seed {seed}: {err:?}");
+                assert!(err.translation_deg < 8.0, "{sample:?} seed {seed}: {err:?}");
+                let true_inliers = p.is_inlier.iter().filter(|x| **x).count();
+                // |d| < 1 px keeps ~95 % of inliers with 0.5 px noise; a slightly-off model loses more.
+                assert!(report.num_inliers as f64 > 0.8 * true_inliers as f64);
+                assert!(
+                    report.num_inliers < true_inliers + 20,
+                    "outliers accepted: {}",
+                    report.num_inliers
+                );
+                assert!(!report.low_parallax);
+            }
+        }
+    }
+
+    #[test]
+    fn all_consensus_kinds_and_no_lo_work_on_clean_data() {
+        let p = street_scene(
+            21,
+            &SceneOptions {
+                num_points: 300,
+                ..Default::default()
+            },
+        );
+        for consensus in [ConsensusKind::InlierCount, ConsensusKind::Msac] {
+            for local_optimization in [false, true] {
+                let options = RansacOptions {
+                    consensus,
+                    local_optimization,
+                    ..Default::default()
+                };
+                let report = solve(&p, &options).expect("a pose");
+                // Without LO the minimal model carries the noise of five points along the weak forward
+                // axis: allow 4° (LO brings it under 1°, see the outlier test).
+                let err = report.pose.error_against(&p.pose_b_a).max_deg();
+                assert!(err < 4.0, "{consensus:?} lo={local_optimization}: {err}°");
+            }
+        }
+    }
+
+    #[test]
+    fn returns_the_top_k_hypotheses_best_first() {
+        let p = street_scene(
+            8,
+            &SceneOptions {
+                num_points: 400,
+                outlier_ratio: 0.3,
+                ..Default::default()
+            },
+        );
+        let options = RansacOptions {
+            top_k: 100,
+            min_iterations: 300,
+            ..Default::default()
+        };
+        let report = solve(&p, &options).expect("a pose");
+        assert_eq!(report.top_hypotheses.len(), 100);
+        for w in report.top_hypotheses.windows(2) {
+            assert!(w[0].score >= w[1].score);
+        }
+        for h in &report.top_hypotheses {
+            assert_eq!(h.sample.len(), 5);
+            assert_eq!(h.inliers.len(), 400);
+            assert_eq!(h.inliers.iter().filter(|x| **x).count(), h.num_inliers);
+        }
+    }
+
+    #[test]
+    fn same_seed_gives_the_same_answer() {
+        let p = street_scene(
+            2,
+            &SceneOptions {
+                num_points: 300,
+                outlier_ratio: 0.4,
+                ..Default::default()
+            },
+        );
+        let a = solve(
+            &p,
+            &RansacOptions {
+                seed: 5,
+                ..Default::default()
+            },
+        )
+        .expect("a pose");
+        let b = solve(
+            &p,
+            &RansacOptions {
+                seed: 5,
+                ..Default::default()
+            },
+        )
+        .expect("a pose");
+        assert_eq!(a.pose, b.pose);
+        assert_eq!(a.iterations, b.iterations);
+    }
+
+    /// A batch scorer that always picks the last of the batch: the driver must honour it.
+    struct PickLast;
+    impl Consensus<EssentialModel> for PickLast {
+        fn score(&self, residuals_sq: &[f64], threshold_sq: f64) -> crate::geometry::ransac::Score {
+            <InlierCount as Consensus<EssentialModel>>::score(
+                &InlierCount,
+                residuals_sq,
+                threshold_sq,
+            )
+        }
+        fn select(&mut self, batch: &[Hypothesis<EssentialModel>]) -> Option<usize> {
+            batch.len().checked_sub(1)
+        }
+    }
+
+    #[test]
+    fn a_batch_scorer_chooses_the_final_hypothesis() {
+        let p = street_scene(
+            4,
+            &SceneOptions {
+                num_points: 300,
+                outlier_ratio: 0.5,
+                ..Default::default()
+            },
+        );
+        let data = Correspondences::new(&p.points_a, &p.points_b, &p.k, &p.k).expect("valid");
+        let options = RansacOptions {
+            top_k: 10,
+            local_optimization: false,
+            ..Default::default()
+        };
+        let report = estimate_relative_pose_with(&data, &options, &mut PickLast).expect("a pose");
+        let last = report.top_hypotheses.last().expect("10 hypotheses");
+        assert_eq!(report.num_inliers, last.num_inliers);
+    }
+
+    #[test]
+    fn too_few_matches_is_an_error() {
+        let p = street_scene(
+            1,
+            &SceneOptions {
+                num_points: 4,
+                ..Default::default()
+            },
+        );
+        assert_eq!(
+            solve(&p, &RansacOptions::default()).unwrap_err(),
+            GeometryError::TooFewCorrespondences { needed: 5, got: 4 }
+        );
+        let p = street_scene(
+            1,
+            &SceneOptions {
+                num_points: 5,
+                ..Default::default()
+            },
+        );
+        let six = RansacOptions {
+            sample: MinimalSample::SixPoint,
+            ..Default::default()
+        };
+        assert_eq!(
+            solve(&p, &six).unwrap_err(),
+            GeometryError::TooFewCorrespondences { needed: 6, got: 5 }
+        );
+    }
+
+    #[test]
+    fn nan_coordinates_and_bad_inputs_are_errors() {
+        let mut p = street_scene(
+            1,
+            &SceneOptions {
+                num_points: 50,
+                ..Default::default()
+            },
+        );
+        p.points_b[17].y = f64::NAN;
+        assert_eq!(
+            solve(&p, &RansacOptions::default()).unwrap_err(),
+            GeometryError::NonFinite { index: 17 }
+        );
+        let p = street_scene(
+            1,
+            &SceneOptions {
+                num_points: 50,
+                ..Default::default()
+            },
+        );
+        let bad_k = Intrinsics::new(0.0, 700.0, 600.0, 180.0);
+        assert_eq!(
+            estimate_relative_pose(
+                &p.points_a,
+                &p.points_b,
+                &bad_k,
+                &p.k,
+                &RansacOptions::default()
+            )
+            .unwrap_err(),
+            GeometryError::InvalidIntrinsics { view: 'a' }
+        );
+        assert!(matches!(
+            estimate_relative_pose(
+                &p.points_a,
+                &p.points_b[..49],
+                &p.k,
+                &p.k,
+                &RansacOptions::default()
+            ),
+            Err(GeometryError::LengthMismatch {
+                points_a: 50,
+                points_b: 49
+            })
+        ));
+        let bad = RansacOptions {
+            threshold_px: -1.0,
+            ..Default::default()
+        };
+        assert!(matches!(
+            solve(&p, &bad),
+            Err(GeometryError::InvalidOptions { .. })
+        ));
+    }
+
+    #[test]
+    fn identical_points_give_an_error_not_a_panic() {
+        let pts = vec![Point2::new(100.0, 100.0); 20];
+        let k = Intrinsics::new(700.0, 700.0, 600.0, 180.0);
+        assert_eq!(
+            estimate_relative_pose(&pts, &pts, &k, &k, &RansacOptions::default()).unwrap_err(),
+            GeometryError::NoModelFound
+        );
+    }
+
+    #[test]
+    fn zero_translation_is_flagged_low_parallax() {
+        let scene = SceneOptions {
+            num_points: 300,
+            forward_m: (0.0, 0.0),
+            ..Default::default()
+        };
+        let mut p = street_scene(3, &scene);
+        // forward_motion still adds centimetres of drift; remove all translation.
+        p.pose_b_a.translation = nalgebra::Vector3::zeros();
+        let k = p.k;
+        let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1);
+        for (a, b) in p.points_a.iter().zip(p.points_b.iter_mut()) {
+            let x = p.pose_b_a.rotation * k.normalized_from_pixel(a);
+            *b = k.pixel_from_camera(&x)
+                + nalgebra::Vector2::new(
+                    rand::Rng::gen_range(&mut rng, -0.5..0.5),
+                    rand::Rng::gen_range(&mut rng, -0.5..0.5),
+                );
+        }
+        match solve(&p, &RansacOptions::default()) {
+            // Any rotation estimate must be close; the translation is meaningless and flagged.
+            Ok(report) => {
+                assert!(report.low_parallax, "pure rotation must be flagged");
+                let rot_err = report.pose.error_against(&p.pose_b_a).rotation_deg;
+                assert!(rot_err < 0.5, "rotation error {rot_err}°");
+            }
+            Err(e) => assert_eq!(e, GeometryError::NoModelFound),
+        }
+    }
+
+    #[test]
+    fn planar_scene_gives_a_result_or_an_error_never_a_panic() {
+        let p = planar_scene(
+            5,
+            &SceneOptions {
+                num_points: 300,
+                outlier_ratio: 0.2,
+                ..Default::default()
+            },
+        );
+        match solve(&p, &RansacOptions::default()) {
+            // A plane admits two essential matrices with full support; both explain the inliers.
+            Ok(report) => assert!(
+                report.num_inliers as f64 > 0.7 * 240.0,
+                "{}",
+                report.num_inliers
+            ),
+            Err(e) => assert_eq!(e, GeometryError::NoModelFound),
+        }
+    }
 }
