@@ -922,7 +922,7 @@ async fn concurrent_workers(ctx: Ctx, workers: usize, crash_rate: f64) {
     );
     let tasks = ctx.store.list_tasks(job).await.unwrap();
     assert_eq!(tasks.len(), 1 + 24 + 1);
-    let ledger = ledger.lock().unwrap();
+    let ledger = ledger.lock().unwrap().clone();
     for task in &tasks {
         assert_eq!(task.state, TaskState::Done);
         assert_eq!(
