@@ -5,29 +5,29 @@
 //! `dataset` → `domain` → `geometry`. `geometry` is the leaf and uses nalgebra only; `pipeline`
 //! is synchronous compute and knows nothing of tokio, sqlx or axum.
 
-/// Subcommands of the `dashpose` binary: argument structs and their `run` functions.
-pub mod commands;
-/// Two-view geometry: minimal solvers, Sampson distance, RANSAC, pose errors, AUC. nalgebra only.
-pub mod geometry;
-/// Plain data types shared by the pipeline, the store and the API; no IO.
-pub mod domain;
-/// Readers and writers for the on-disk sequence formats (KITTI poses/calib, pair files).
-pub mod dataset;
-/// Synchronous compute: frame decoding, feature extraction, matching, pair estimation.
-pub mod pipeline;
-/// `dashpose eval`: pair files → pipeline modes → AUC tables.
-pub mod eval;
-/// `dashpose synth`: deterministic synthetic dashcam sequences with exact ground truth.
-pub mod synth;
-/// Service configuration: one clap struct per service command, validated once.
-pub mod config;
-/// The only place that speaks SQL: the store trait and its SQLite and Postgres adapters.
-pub mod store;
-/// Task lifecycle on the store: enqueue, claim (lease), heartbeat, complete, retry, reap.
-pub mod queue;
-/// Clip and frame files on disk: temp file → fsync → rename.
-pub mod blobs;
 /// HTTP API (axum + utoipa); knows store/queue/blobs, never the pipeline internals.
 pub mod api;
+/// Clip and frame files on disk: temp file → fsync → rename.
+pub mod blobs;
+/// Subcommands of the `dashpose` binary: argument structs and their `run` functions.
+pub mod commands;
+/// Service configuration: one clap struct per service command, validated once.
+pub mod config;
+/// Readers and writers for the on-disk sequence formats (KITTI poses/calib, pair files).
+pub mod dataset;
+/// Plain data types shared by the pipeline, the store and the API; no IO.
+pub mod domain;
+/// `dashpose eval`: pair files → pipeline modes → AUC tables.
+pub mod eval;
+/// Two-view geometry: minimal solvers, Sampson distance, RANSAC, pose errors, AUC. nalgebra only.
+pub mod geometry;
+/// Synchronous compute: frame decoding, feature extraction, matching, pair estimation.
+pub mod pipeline;
+/// Task lifecycle on the store: enqueue, claim (lease), heartbeat, complete, retry, reap.
+pub mod queue;
+/// The only place that speaks SQL: the store trait and its SQLite and Postgres adapters.
+pub mod store;
+/// `dashpose synth`: deterministic synthetic dashcam sequences with exact ground truth.
+pub mod synth;
 /// Bridges async and compute: claim loop, heartbeats, compute threads owning the pipeline.
 pub mod worker;

@@ -19,7 +19,11 @@ mod worker;
 pub const EXIT_BAD_INPUT: u8 = 2;
 
 #[derive(Debug, Parser)]
-#[command(name = "dashpose", version, about = "Dashcam clips in, accurate camera poses out")]
+#[command(
+    name = "dashpose",
+    version,
+    about = "Dashcam clips in, accurate camera poses out"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,

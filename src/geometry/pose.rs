@@ -27,7 +27,10 @@ impl PoseError {
 
 impl RelativePose {
     pub fn new(rotation: Rotation3<f64>, translation: Vector3<f64>) -> Self {
-        Self { rotation, translation }
+        Self {
+            rotation,
+            translation,
+        }
     }
 
     pub fn identity() -> Self {
@@ -46,9 +49,18 @@ impl RelativePose {
         let r = self.rotation.matrix();
         let t = &self.translation;
         [
-            r[(0, 0)], r[(0, 1)], r[(0, 2)], t.x,
-            r[(1, 0)], r[(1, 1)], r[(1, 2)], t.y,
-            r[(2, 0)], r[(2, 1)], r[(2, 2)], t.z,
+            r[(0, 0)],
+            r[(0, 1)],
+            r[(0, 2)],
+            t.x,
+            r[(1, 0)],
+            r[(1, 1)],
+            r[(1, 2)],
+            t.y,
+            r[(2, 0)],
+            r[(2, 1)],
+            r[(2, 2)],
+            t.z,
         ]
     }
 
@@ -69,7 +81,11 @@ impl RelativePose {
     /// The same pose with unit translation (zero translation stays zero).
     pub fn with_unit_translation(&self) -> RelativePose {
         let n = self.translation.norm();
-        let t = if n > 0.0 { self.translation / n } else { self.translation };
+        let t = if n > 0.0 {
+            self.translation / n
+        } else {
+            self.translation
+        };
         RelativePose::new(self.rotation, t)
     }
 
@@ -91,11 +107,17 @@ impl RelativePose {
         let cos_r = ((r_delta.matrix().trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
         let n = self.translation.norm() * gt.translation.norm();
         let translation_deg = if n > 1e-12 {
-            (self.translation.dot(&gt.translation) / n).clamp(-1.0, 1.0).acos().to_degrees()
+            (self.translation.dot(&gt.translation) / n)
+                .clamp(-1.0, 1.0)
+                .acos()
+                .to_degrees()
         } else {
             90.0
         };
-        PoseError { rotation_deg: cos_r.acos().to_degrees(), translation_deg }
+        PoseError {
+            rotation_deg: cos_r.acos().to_degrees(),
+            translation_deg,
+        }
     }
 }
 

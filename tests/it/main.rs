@@ -1,0 +1,3 @@
+//! Integration tests, one binary, grouped by area.
+
+mod synth;
