@@ -10,6 +10,7 @@
 //! Which stages run is a [`Mode`], the paper's ablations (Table III). A mode whose model has not
 //! landed is an error ([`PipelineError::ModeUnavailable`]), never a silent fallback.
 
+pub mod decode;
 pub mod estimate;
 pub mod features;
 pub mod image_io;
