@@ -1,0 +1,297 @@
+//! What a clip asks for and what its job produced, as the API stores it and the worker reads it:
+//! the validated upload spec ([`ClipSpec`], kept in `clips.metadata`), the payload of pair-batch
+//! tasks ([`PairBatch`]), and the JSON records of results ([`PairRecord`], [`MatchRecord`],
+//! [`TrajectoryPoint`], [`MetricsRecord`]) kept in `pair_results` and on the job row. Plain serde
+//! types; the API has its own view types, the store treats these as opaque JSON.
+
+use serde::{Deserialize, Serialize};
+
+use crate::geometry::{Intrinsics, RelativePose};
+
+/// How the camera is described: full pinhole intrinsics, or a horizontal field of view (focal from
+/// the frame width, principal point at the frame centre, known once frames are decoded).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CameraSpec {
+    Pinhole(Intrinsics),
+    HfovDeg(f64),
+}
+
+impl CameraSpec {
+    /// Intrinsics for frames of `width` x `height` pixels.
+    pub fn intrinsics(&self, width: u32, height: u32) -> Intrinsics {
+        match *self {
+            CameraSpec::Pinhole(k) => k,
+            CameraSpec::HfovDeg(hfov) => Intrinsics::from_hfov(hfov, width, height),
+        }
+    }
+}
+
+/// Which frames of the clip are used.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SamplingSpec {
+    All,
+    EveryNth(u32),
+    Fps(f64),
+}
+
+impl SamplingSpec {
+    /// Source frame (line of a ground-truth file) of sampled frame `k`; `None` under fps
+    /// resampling, where a sampled frame has no single source.
+    pub fn source_index(&self, k: usize) -> Option<usize> {
+        match *self {
+            SamplingSpec::All => Some(k),
+            SamplingSpec::EveryNth(n) => Some(k * n.max(1) as usize),
+            SamplingSpec::Fps(_) => None,
+        }
+    }
+}
+
+/// Which frame pairs are estimated, in sampled-frame indices.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PairPlan {
+    /// Every `i` in steps of `stride`, paired with `i + gap` for each gap in `min_gap..=max_gap`.
+    Gaps {
+        min_gap: u32,
+        max_gap: u32,
+        stride: u32,
+    },
+    Explicit(Vec<[u32; 2]>),
+}
+
+/// A pair list that does not fit the decoded clip.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum PlanError {
+    #[error(
+        "pairs[{index}] = [{i}, {j}] is outside the clip's {frames} frames (indices 0..{frames})"
+    )]
+    OutOfRange {
+        index: usize,
+        i: u32,
+        j: u32,
+        frames: u32,
+    },
+    #[error("the pair policy yields no pairs for a clip of {frames} frames")]
+    Empty { frames: u32 },
+}
+
+impl PairPlan {
+    /// The consecutive-frame policy: what a trajectory needs and the default.
+    pub const CONSECUTIVE: PairPlan = PairPlan::Gaps {
+        min_gap: 1,
+        max_gap: 1,
+        stride: 1,
+    };
+
+    /// The planned pairs for a clip of `frames` sampled frames, in order.
+    pub fn pairs(&self, frames: u32) -> Result<Vec<[u32; 2]>, PlanError> {
+        let pairs = match self {
+            PairPlan::Gaps {
+                min_gap,
+                max_gap,
+                stride,
+            } => {
+                let mut out = Vec::new();
+                let mut i = 0u32;
+                while i < frames {
+                    for gap in *min_gap..=*max_gap {
+                        match i.checked_add(gap) {
+                            Some(j) if j < frames => out.push([i, j]),
+                            _ => break,
+                        }
+                    }
+                    i = i.saturating_add((*stride).max(1));
+                }
+                out
+            }
+            PairPlan::Explicit(pairs) => {
+                if let Some((index, &[i, j])) = pairs
+                    .iter()
+                    .enumerate()
+                    .find(|(_, p)| p[0] >= frames || p[1] >= frames)
+                {
+                    return Err(PlanError::OutOfRange {
+                        index,
+                        i,
+                        j,
+                        frames,
+                    });
+                }
+                pairs.clone()
+            }
+        };
+        if pairs.is_empty() {
+            return Err(PlanError::Empty { frames });
+        }
+        Ok(pairs)
+    }
+}
+
+/// The kind of file the clip was uploaded as.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ClipSource {
+    Video,
+    Zip,
+    Tar,
+}
+
+/// The validated upload: everything the worker needs besides the clip's files.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClipSpec {
+    pub camera: CameraSpec,
+    pub sampling: SamplingSpec,
+    pub pairs: PairPlan,
+    pub source: ClipSource,
+    /// A KITTI `poses.txt` was uploaded with the clip (line k = source frame k).
+    pub ground_truth: bool,
+}
+
+/// One planned pair: its position in the job's pair list and its two sampled frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PlannedPair {
+    pub index: u32,
+    pub i: u32,
+    pub j: u32,
+}
+
+/// Payload of a `pairs` task: a batch of pairs and the intrinsics resolved by prepare.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PairBatch {
+    pub intrinsics: Intrinsics,
+    pub pairs: Vec<PlannedPair>,
+}
+
+/// A pose in stored form: `T_j_i` (maps points of frame i into frame j), unit translation.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PoseRecord {
+    pub rotation_wxyz: [f64; 4],
+    pub translation: [f64; 3],
+}
+
+impl PoseRecord {
+    pub fn from_pose(pose: &RelativePose) -> Self {
+        let t = pose.translation;
+        Self {
+            rotation_wxyz: pose.quaternion_wxyz(),
+            translation: [t.x, t.y, t.z],
+        }
+    }
+
+    pub fn to_pose(&self) -> RelativePose {
+        let [w, x, y, z] = self.rotation_wxyz;
+        let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
+        let [tx, ty, tz] = self.translation;
+        RelativePose::new(q.to_rotation_matrix(), nalgebra::Vector3::new(tx, ty, tz))
+    }
+}
+
+/// The stored result of one pair (`pair_results.result`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PairRecord {
+    /// `None` when the pair failed; `failure` says why.
+    pub pose: Option<PoseRecord>,
+    /// The motion prior, once a regressor exists.
+    pub prior: Option<PoseRecord>,
+    /// In [0, 1].
+    pub confidence: f64,
+    pub num_inliers: u32,
+    pub num_matches: u32,
+    pub failure: Option<String>,
+    /// Stage milliseconds of this pair.
+    pub timings: Vec<(String, f64)>,
+}
+
+/// Keypoints, matches and inlier flags of one pair (`pair_results.matches`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MatchRecord {
+    /// Pixel positions `[x, y]` in frame i and in frame j.
+    pub keypoints_i: Vec<[f32; 2]>,
+    pub keypoints_j: Vec<[f32; 2]>,
+    /// `[index into keypoints_i, index into keypoints_j]`.
+    pub matches: Vec<[u32; 2]>,
+    pub inliers: Vec<bool>,
+}
+
+/// One frame of the chained trajectory: camera-to-world pose (world = frame 0's camera, as
+/// KITTI `poses.txt`). Monocular pairs have no scale: every chained step has unit length.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TrajectoryPoint {
+    pub frame: u32,
+    pub rotation_wxyz: [f64; 4],
+    pub position: [f64; 3],
+}
+
+/// Error of one pair against ground truth; failures have no angles and count as infinite.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PairMetric {
+    pub index: u32,
+    pub frames: [u32; 2],
+    pub rotation_deg: Option<f64>,
+    pub translation_deg: Option<f64>,
+    /// max(rotation, translation) error, the protocol's pair error; `None` for a failed pair.
+    pub error_deg: Option<f64>,
+}
+
+/// Accuracy of a job against ground truth (`jobs.metrics`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MetricsRecord {
+    pub auc5: f64,
+    pub auc10: f64,
+    pub auc20: f64,
+    pub pairs: u32,
+    pub failures: u32,
+    pub per_pair: Vec<PairMetric>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gap_policy_pairs_every_stride_with_each_gap_inside_the_clip() {
+        let plan = PairPlan::Gaps {
+            min_gap: 1,
+            max_gap: 2,
+            stride: 2,
+        };
+        assert_eq!(plan.pairs(5).unwrap(), vec![[0, 1], [0, 2], [2, 3], [2, 4]]);
+        assert_eq!(
+            PairPlan::CONSECUTIVE.pairs(3).unwrap(),
+            vec![[0, 1], [1, 2]]
+        );
+        assert_eq!(
+            PairPlan::CONSECUTIVE.pairs(1),
+            Err(PlanError::Empty { frames: 1 })
+        );
+    }
+
+    #[test]
+    fn explicit_pairs_outside_the_clip_name_the_pair() {
+        let plan = PairPlan::Explicit(vec![[0, 1], [2, 9]]);
+        let err = plan.pairs(5).unwrap_err();
+        assert_eq!(
+            err,
+            PlanError::OutOfRange {
+                index: 1,
+                i: 2,
+                j: 9,
+                frames: 5
+            }
+        );
+        assert!(err.to_string().contains("pairs[1]"));
+    }
+
+    #[test]
+    fn pose_record_round_trips() {
+        let pose = RelativePose::new(
+            nalgebra::Rotation3::from_euler_angles(0.1, -0.2, 0.05),
+            nalgebra::Vector3::new(0.0, 0.6, 0.8),
+        );
+        let back = PoseRecord::from_pose(&pose).to_pose();
+        // Quaternion round trip in f64: errors at the 1e-12 level.
+        assert!(back.error_against(&pose).max_deg() < 1e-6);
+    }
+}
