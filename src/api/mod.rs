@@ -1,1 +1,128 @@
-//! HTTP API: axum routes with utoipa annotations.
+//! HTTP API: axum routes with utoipa annotations. Knows the store, the queue and the blob layout,
+//! never the pipeline's internals (it uses `pipeline::decode` only to refuse a bad archive at the
+//! door). The app is a function, [`router`]; [`serve`] runs it on a listener until a shutdown
+//! future resolves, which is how `dashpose serve` and the tests both start it.
+//!
+//! Paths are the ones fleet clients already call, without a version prefix.
+
+pub mod clips;
+pub mod error;
+pub mod jobs;
+pub mod metadata;
+pub mod ops;
+pub mod time;
+pub mod views;
+
+use std::future::Future;
+use std::sync::Arc;
+
+use axum::extract::DefaultBodyLimit;
+use axum::routing::{get, post};
+use axum::Router;
+use utoipa::OpenApi;
+
+use crate::blobs::Blobs;
+use crate::pipeline::decode::DecodeLimits;
+use crate::store::Store;
+
+/// Shared state of every handler; cheap to clone.
+#[derive(Clone)]
+pub struct AppState {
+    pub store: Store,
+    pub blobs: Blobs,
+    /// Largest accepted upload, bytes, all parts together.
+    pub max_upload_bytes: u64,
+    /// Limits the ingest checks of frame archives apply (the worker applies the same).
+    pub decode_limits: DecodeLimits,
+    pub http: Arc<ops::HttpMetrics>,
+}
+
+impl AppState {
+    pub fn new(
+        store: Store,
+        blobs: Blobs,
+        max_upload_bytes: u64,
+        decode_limits: DecodeLimits,
+    ) -> Self {
+        Self {
+            store,
+            blobs,
+            max_upload_bytes,
+            decode_limits,
+            http: Arc::default(),
+        }
+    }
+}
+
+#[derive(OpenApi)]
+#[openapi(
+    info(title = "dashpose", description = "Dashcam clips in, relative camera poses and trajectories out."),
+    paths(
+        clips::create_clip, jobs::get_clip, jobs::list_jobs, jobs::get_job, jobs::get_job_poses,
+        jobs::get_job_matches, jobs::get_job_metrics, jobs::get_job_events, jobs::cancel_job,
+        jobs::retry_job, ops::healthz, ops::readyz, ops::metrics,
+    ),
+    components(schemas(error::ErrorCode, metadata::ClipMetadata)),
+    tags(
+        (name = "clips", description = "uploads"),
+        (name = "jobs", description = "processing runs: status, progress, control"),
+        (name = "results", description = "poses, trajectories, matches, metrics"),
+        (name = "ops", description = "health and monitoring"),
+    )
+)]
+pub struct ApiDoc;
+
+/// The OpenAPI document, pretty-printed JSON with a trailing newline (the committed
+/// `openapi/openapi.json` is exactly this).
+pub fn openapi_json() -> String {
+    let mut doc = ApiDoc::openapi();
+    // The crate version would make the committed file drift on every release bump.
+    doc.info.version = "1".into();
+    let mut out = doc
+        .to_pretty_json()
+        .unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
+    out.push('\n');
+    out
+}
+
+/// All routes, with the upload body limit on `POST /clips` only.
+pub fn router(state: AppState) -> Router {
+    let upload_limit = usize::try_from(state.max_upload_bytes).unwrap_or(usize::MAX);
+    Router::new()
+        .route(
+            "/clips",
+            post(clips::create_clip).layer(DefaultBodyLimit::max(upload_limit)),
+        )
+        .route("/clips/{id}", get(jobs::get_clip))
+        .route("/jobs", get(jobs::list_jobs))
+        .route("/jobs/{id}", get(jobs::get_job))
+        .route("/jobs/{id}/poses", get(jobs::get_job_poses))
+        .route("/jobs/{id}/matches", get(jobs::get_job_matches))
+        .route("/jobs/{id}/metrics", get(jobs::get_job_metrics))
+        .route("/jobs/{id}/events", get(jobs::get_job_events))
+        .route("/jobs/{id}/cancel", post(jobs::cancel_job))
+        .route("/jobs/{id}/retry", post(jobs::retry_job))
+        .route("/healthz", get(ops::healthz))
+        .route("/readyz", get(ops::readyz))
+        .route("/metrics", get(ops::metrics))
+        .route("/openapi.json", get(ops::openapi_json))
+        .route("/docs", get(ops::docs))
+        .fallback(ops::not_found)
+        .method_not_allowed_fallback(ops::method_not_allowed)
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            ops::track_requests,
+        ))
+        .with_state(state)
+}
+
+/// Serves the router on `listener` until `shutdown` resolves; in-flight requests finish first.
+pub async fn serve(
+    listener: tokio::net::TcpListener,
+    state: AppState,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    axum::serve(listener, router(state))
+        .with_graceful_shutdown(shutdown)
+        .await
+}

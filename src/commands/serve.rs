@@ -1,10 +1,134 @@
-//! `dashpose serve`: not built yet; the command exists so the CLI shape is fixed.
+//! `dashpose serve`: the API with in-process workers on the embedded default (SQLite + a blob
+//! directory under `--data-dir`) or on Postgres. Also holds what the service commands share:
+//! the runtime, opening the store, and the SIGTERM/SIGINT shutdown token.
 
 use std::process::ExitCode;
 
-#[derive(Debug, clap::Args)]
-pub struct Args {}
+use anyhow::Context;
+use tokio_util::sync::CancellationToken;
 
-pub fn run(_args: Args) -> anyhow::Result<ExitCode> {
-    anyhow::bail!("`dashpose serve` is not available yet")
+use crate::api::{self, AppState};
+use crate::blobs::Blobs;
+use crate::config::{ServeArgs, StoreSettings, WorkerSettings};
+use crate::pipeline::decode::DecodeLimits;
+use crate::pipeline::PipelineConfig;
+use crate::queue::QueueConfig;
+use crate::store::{Store, StoreOptions};
+use crate::worker::{pipeline_factory, WorkerConfig, WorkerPool};
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    pub serve: ServeArgs,
+}
+
+/// A multi-threaded runtime for the async side; compute runs on the workers' own threads.
+pub(super) fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_name("dashpose-async")
+        .build()
+        .context("cannot start the async runtime")
+}
+
+/// Opens the blob directory and the database, and applies migrations.
+pub(super) async fn open_store(settings: &StoreSettings) -> anyhow::Result<(Store, Blobs)> {
+    let blobs = Blobs::open(&settings.data_dir).with_context(|| {
+        format!(
+            "cannot open the data directory {}",
+            settings.data_dir.display()
+        )
+    })?;
+    let store = Store::connect(settings.database.expose(), StoreOptions::default())
+        .await
+        .with_context(|| format!("cannot open the database {}", settings.database))?;
+    store
+        .migrate()
+        .await
+        .context("cannot migrate the database")?;
+    Ok((store, blobs))
+}
+
+/// A token cancelled on the first SIGTERM or SIGINT.
+pub(super) fn shutdown_on_signal() -> CancellationToken {
+    let token = CancellationToken::new();
+    let cancel = token.clone();
+    tokio::spawn(async move {
+        let mut term = match tokio::signal::unix::signal(
+            tokio::signal::unix::SignalKind::terminate(),
+        ) {
+            Ok(s) => s,
+            Err(error) => {
+                tracing::error!(%error, "cannot listen for SIGTERM; only SIGINT stops the service");
+                let _ = tokio::signal::ctrl_c().await;
+                cancel.cancel();
+                return;
+            }
+        };
+        tokio::select! {
+            _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
+            _ = tokio::signal::ctrl_c() => tracing::info!("SIGINT: shutting down"),
+        }
+        cancel.cancel();
+    });
+    token
+}
+
+/// The decode limits a worker applies (and the API checks archives against).
+pub(super) fn decode_limits(worker: &WorkerSettings) -> DecodeLimits {
+    DecodeLimits {
+        max_frames: worker.max_frames,
+        timeout: worker.decode_timeout,
+        ..DecodeLimits::default()
+    }
+}
+
+/// Worker settings → pool config.
+pub(super) fn worker_config(worker: &WorkerSettings, name: &str) -> WorkerConfig {
+    WorkerConfig {
+        threads: worker.workers,
+        queue: QueueConfig {
+            lease: worker.lease,
+            ..QueueConfig::default()
+        },
+        decode: decode_limits(worker),
+        shutdown_grace: worker.shutdown_grace,
+        name: name.to_string(),
+        ..WorkerConfig::default()
+    }
+}
+
+pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    let settings = args.serve.validate()?;
+    runtime()?.block_on(async move {
+        let (store, blobs) = open_store(&settings.store).await?;
+        let listener = tokio::net::TcpListener::bind(settings.listen)
+            .await
+            .with_context(|| format!("cannot listen on {}", settings.listen))?;
+        tracing::info!(
+            "listening on http://{} (database {}, data {}, {} workers; docs at /docs)",
+            listener.local_addr()?,
+            settings.store.database,
+            settings.store.data_dir.display(),
+            settings.worker.workers
+        );
+        let shutdown = shutdown_on_signal();
+        let pool = WorkerPool::spawn(
+            store.clone(),
+            blobs.clone(),
+            worker_config(&settings.worker, "dashpose-serve"),
+            pipeline_factory(PipelineConfig::default()),
+        )?;
+        let state = AppState::new(
+            store,
+            blobs,
+            settings.max_upload_bytes,
+            decode_limits(&settings.worker),
+        );
+        api::serve(listener, state, shutdown.clone().cancelled_owned()).await?;
+        // The API has stopped taking requests; let the workers wind down their leases.
+        pool.shutdown().await;
+        tracing::info!("stopped");
+        Ok(ExitCode::SUCCESS)
+    })
 }

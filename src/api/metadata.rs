@@ -1,0 +1,304 @@
+//! The `metadata` part of `POST /clips`: its JSON shape (documented in the OpenAPI schema) and its
+//! validation into a [`ClipSpec`]. Every rejection names the field (`metadata.intrinsics.fx`) and
+//! what is allowed, so a fleet client can fix its request without reading the server log.
+
+use serde::Deserialize;
+use utoipa::ToSchema;
+
+use super::error::ApiError;
+use super::time::millis_from_rfc3339;
+use crate::domain::spec::{CameraSpec, ClipSource, ClipSpec, PairPlan, SamplingSpec};
+use crate::domain::UnixMillis;
+use crate::geometry::Intrinsics;
+
+/// Largest frame gap of a pair policy: beyond this frames share nothing.
+pub const MAX_GAP: u32 = 1000;
+/// Most explicit pairs one clip may list.
+pub const MAX_EXPLICIT_PAIRS: usize = 100_000;
+/// Longest accepted vehicle id.
+pub const MAX_VEHICLE_ID_LEN: usize = 128;
+/// Highest resampling rate, frames per second.
+pub const MAX_FPS: f64 = 240.0;
+
+/// Camera intrinsics in pixels: either `fx, fy, cx, cy`, or `hfov_deg` alone (focal length from
+/// the frame width, principal point at the frame centre).
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct IntrinsicsInput {
+    pub fx: Option<f64>,
+    pub fy: Option<f64>,
+    pub cx: Option<f64>,
+    pub cy: Option<f64>,
+    /// Horizontal field of view, degrees, in (0, 180).
+    pub hfov_deg: Option<f64>,
+}
+
+/// Frame sampling: `fps` (videos only) or `every_nth`; omitted, every frame is used.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SamplingInput {
+    pub fps: Option<f64>,
+    pub every_nth: Option<u32>,
+}
+
+/// Pairs by frame gaps: every `stride`-th frame `i` is paired with `i + g` for `g` in
+/// `min_gap..=max_gap` (indices of sampled frames).
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PairPolicyInput {
+    pub min_gap: Option<u32>,
+    pub max_gap: Option<u32>,
+    pub stride: Option<u32>,
+}
+
+/// A pair policy object, or an explicit list `[[i, j], …]` of sampled-frame indices.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(untagged)]
+pub enum PairsInput {
+    Policy(PairPolicyInput),
+    Explicit(Vec<[u32; 2]>),
+}
+
+/// The `metadata` part of a clip upload (JSON).
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ClipMetadata {
+    /// Required.
+    pub intrinsics: Option<IntrinsicsInput>,
+    pub sampling: Option<SamplingInput>,
+    /// Default: consecutive frames (`{min_gap: 1, max_gap: 1, stride: 1}`).
+    pub pairs: Option<PairsInput>,
+    pub vehicle_id: Option<String>,
+    /// RFC 3339, e.g. `2026-12-13T10:00:00Z`.
+    pub captured_at: Option<String>,
+}
+
+/// A validated metadata part.
+#[derive(Debug, Clone)]
+pub struct ValidMetadata {
+    pub spec: ClipSpec,
+    pub vehicle_id: Option<String>,
+    pub captured_at: Option<UnixMillis>,
+}
+
+fn positive(field: &str, v: Option<f64>) -> Result<f64, ApiError> {
+    match v {
+        None => Err(ApiError::missing(field, "a positive number of pixels")),
+        Some(v) if v.is_finite() && v > 0.0 => Ok(v),
+        Some(v) => Err(ApiError::invalid(
+            field,
+            format!("must be a positive number of pixels (got {v})"),
+        )),
+    }
+}
+
+fn finite(field: &str, v: Option<f64>) -> Result<f64, ApiError> {
+    match v {
+        None => Err(ApiError::missing(field, "a number of pixels")),
+        Some(v) if v.is_finite() => Ok(v),
+        Some(v) => Err(ApiError::invalid(
+            field,
+            format!("must be finite (got {v})"),
+        )),
+    }
+}
+
+fn camera_from_input(k: Option<IntrinsicsInput>) -> Result<CameraSpec, ApiError> {
+    let field = "metadata.intrinsics";
+    let k = k.ok_or_else(|| ApiError::missing(field, "{fx, fy, cx, cy} or {hfov_deg}"))?;
+    let any_pinhole = k.fx.is_some() || k.fy.is_some() || k.cx.is_some() || k.cy.is_some();
+    match (k.hfov_deg, any_pinhole) {
+        (Some(_), true) => Err(ApiError::invalid(
+            field,
+            "give either {fx, fy, cx, cy} or {hfov_deg}, not both",
+        )),
+        (Some(h), false) if h.is_finite() && h > 0.0 && h < 180.0 => Ok(CameraSpec::HfovDeg(h)),
+        (Some(h), false) => Err(ApiError::invalid(
+            "metadata.intrinsics.hfov_deg",
+            format!("must be in (0, 180) degrees (got {h})"),
+        )),
+        (None, _) => {
+            let fx = positive("metadata.intrinsics.fx", k.fx)?;
+            let fy = positive("metadata.intrinsics.fy", k.fy)?;
+            let cx = finite("metadata.intrinsics.cx", k.cx)?;
+            let cy = finite("metadata.intrinsics.cy", k.cy)?;
+            Ok(CameraSpec::Pinhole(Intrinsics::new(fx, fy, cx, cy)))
+        }
+    }
+}
+
+fn sampling_from_input(s: Option<SamplingInput>) -> Result<SamplingSpec, ApiError> {
+    let Some(s) = s else {
+        return Ok(SamplingSpec::All);
+    };
+    match (s.fps, s.every_nth) {
+        (Some(_), Some(_)) => Err(ApiError::invalid(
+            "metadata.sampling",
+            "give either fps or every_nth, not both",
+        )),
+        (Some(f), None) if f.is_finite() && f > 0.0 && f <= MAX_FPS => Ok(SamplingSpec::Fps(f)),
+        (Some(f), None) => Err(ApiError::invalid(
+            "metadata.sampling.fps",
+            format!("must be in (0, {MAX_FPS}] (got {f})"),
+        )),
+        (None, Some(0)) => Err(ApiError::invalid(
+            "metadata.sampling.every_nth",
+            "must be at least 1",
+        )),
+        (None, Some(1)) | (None, None) => Ok(SamplingSpec::All),
+        (None, Some(n)) => Ok(SamplingSpec::EveryNth(n)),
+    }
+}
+
+fn pairs_from_input(p: Option<PairsInput>) -> Result<PairPlan, ApiError> {
+    match p {
+        None => Ok(PairPlan::CONSECUTIVE),
+        Some(PairsInput::Policy(p)) => {
+            let min_gap = p.min_gap.unwrap_or(1);
+            let max_gap = p.max_gap.unwrap_or(min_gap);
+            let stride = p.stride.unwrap_or(1);
+            if min_gap == 0 {
+                return Err(ApiError::invalid(
+                    "metadata.pairs.min_gap",
+                    "must be at least 1",
+                ));
+            }
+            if max_gap < min_gap || max_gap > MAX_GAP {
+                return Err(ApiError::invalid(
+                    "metadata.pairs.max_gap",
+                    format!("must be in min_gap..={MAX_GAP} (got {max_gap}, min_gap {min_gap})"),
+                ));
+            }
+            if stride == 0 {
+                return Err(ApiError::invalid(
+                    "metadata.pairs.stride",
+                    "must be at least 1",
+                ));
+            }
+            Ok(PairPlan::Gaps {
+                min_gap,
+                max_gap,
+                stride,
+            })
+        }
+        Some(PairsInput::Explicit(pairs)) => {
+            if pairs.is_empty() || pairs.len() > MAX_EXPLICIT_PAIRS {
+                return Err(ApiError::invalid(
+                    "metadata.pairs",
+                    format!(
+                        "must list 1..={MAX_EXPLICIT_PAIRS} pairs (got {})",
+                        pairs.len()
+                    ),
+                ));
+            }
+            if let Some((k, p)) = pairs.iter().enumerate().find(|(_, p)| p[0] == p[1]) {
+                return Err(ApiError::invalid(
+                    &format!("metadata.pairs[{k}]"),
+                    format!("pairs a frame with itself ({p:?})"),
+                ));
+            }
+            Ok(PairPlan::Explicit(pairs))
+        }
+    }
+}
+
+/// Parses and validates the metadata JSON for a clip uploaded as `source`.
+pub fn validate_metadata(bytes: &[u8], source: ClipSource) -> Result<ValidMetadata, ApiError> {
+    let de = &mut serde_json::Deserializer::from_slice(bytes);
+    let raw: ClipMetadata = serde_path_to_error::deserialize(de).map_err(|err| {
+        let path = err.path().to_string();
+        let field = if path == "." {
+            "metadata".to_string()
+        } else {
+            format!("metadata.{path}")
+        };
+        ApiError::invalid(&field, err.into_inner())
+    })?;
+    let camera = camera_from_input(raw.intrinsics)?;
+    let sampling = sampling_from_input(raw.sampling)?;
+    if matches!(sampling, SamplingSpec::Fps(_)) && source != ClipSource::Video {
+        return Err(ApiError::invalid(
+            "metadata.sampling.fps",
+            "only for a video part; frame archives have no clock (use every_nth)",
+        ));
+    }
+    let pairs = pairs_from_input(raw.pairs)?;
+    let vehicle_id = match raw.vehicle_id {
+        Some(v)
+            if v.is_empty() || v.len() > MAX_VEHICLE_ID_LEN || v.chars().any(char::is_control) =>
+        {
+            return Err(ApiError::invalid(
+                "metadata.vehicle_id",
+                format!("must be 1..={MAX_VEHICLE_ID_LEN} printable characters"),
+            ))
+        }
+        v => v,
+    };
+    let captured_at = raw
+        .captured_at
+        .map(|s| millis_from_rfc3339(&s))
+        .transpose()
+        .map_err(|why| ApiError::invalid("metadata.captured_at", why))?;
+    Ok(ValidMetadata {
+        spec: ClipSpec {
+            camera,
+            sampling,
+            pairs,
+            source,
+            ground_truth: false,
+        },
+        vehicle_id,
+        captured_at,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn message(json: &str) -> String {
+        validate_metadata(json.as_bytes(), ClipSource::Zip)
+            .unwrap_err()
+            .message
+    }
+
+    #[test]
+    fn valid_metadata_becomes_a_spec() {
+        let m = validate_metadata(
+            br#"{"intrinsics":{"hfov_deg":90},"sampling":{"every_nth":2},
+                 "pairs":{"min_gap":1,"max_gap":3},"vehicle_id":"car-7",
+                 "captured_at":"2026-12-13T10:00:00Z"}"#,
+            ClipSource::Video,
+        )
+        .unwrap();
+        assert_eq!(m.spec.camera, CameraSpec::HfovDeg(90.0));
+        assert_eq!(m.spec.sampling, SamplingSpec::EveryNth(2));
+        assert_eq!(
+            m.spec.pairs,
+            PairPlan::Gaps {
+                min_gap: 1,
+                max_gap: 3,
+                stride: 1
+            }
+        );
+        assert_eq!(m.vehicle_id.as_deref(), Some("car-7"));
+    }
+
+    #[test]
+    fn rejections_name_the_field() {
+        assert!(message("{}").starts_with("metadata.intrinsics: required"));
+        let neg = r#"{"intrinsics":{"fx":-700,"fy":700,"cx":600,"cy":180}}"#;
+        assert!(message(neg).starts_with("metadata.intrinsics.fx: must be a positive"));
+        let typo = r#"{"intrinsics":{"fx":700,"fy":700,"cx":600,"cy":180},"sampling":{"fsp":3}}"#;
+        assert!(
+            message(typo).starts_with("metadata.sampling"),
+            "{}",
+            message(typo)
+        );
+        let fps = r#"{"intrinsics":{"hfov_deg":90},"sampling":{"fps":5}}"#;
+        assert!(message(fps).starts_with("metadata.sampling.fps"));
+        let self_pair = r#"{"intrinsics":{"hfov_deg":90},"pairs":[[0,1],[3,3]]}"#;
+        assert!(message(self_pair).starts_with("metadata.pairs[1]"));
+        assert!(message("not json").starts_with("metadata"));
+    }
+}

@@ -1,0 +1,485 @@
+//! The bodies of the three task kinds, synchronous, run on a compute thread: `prepare` (decode the
+//! clip, features per frame as blobs, plan the pair batches), `pairs` (estimate a batch of pairs
+//! from stored features) and `finalize` (chain the trajectory, metrics against ground truth, job
+//! timings). Each returns the [`Completion`] the worker commits atomically with the task; nothing
+//! here talks to the database, so a task killed at any instant leaves only files that its next
+//! attempt overwrites.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use super::compute::Compute;
+use super::TaskError;
+use crate::blobs::{BlobKey, Blobs};
+use crate::domain::spec::{
+    parse_kitti_poses, ClipSpec, MatchRecord, MetricsRecord, PairBatch, PairMetric, PairRecord,
+    PlannedPair, PoseRecord, TrajectoryPoint, CLIP_FILE, GROUND_TRUTH_FILE,
+};
+use crate::domain::{Clip, JobId, NewTask, PairResult, Task, TaskKind};
+use crate::geometry::{pose_auc, RelativePose};
+use crate::pipeline::decode::{decode_clip, DecodeLimits, Sampling};
+use crate::pipeline::image_io::load_gray;
+use crate::pipeline::{Features, PairEstimate, StageTimings};
+use crate::store::Completion;
+
+/// Pairs per `pairs` task: small enough that a lost lease costs seconds, large enough that queue
+/// round trips are noise next to the matching.
+pub const PAIRS_PER_TASK: usize = 16;
+/// AUC thresholds of the evaluation protocol, degrees.
+pub const AUC_THRESHOLDS_DEG: [f64; 3] = [5.0, 10.0, 20.0];
+/// Name of the scratch directory for decoded frames inside a job's blob directory.
+const DECODE_SCRATCH: &str = "decode-scratch";
+
+/// Flags a running task polls between frames and pairs: the lease was lost, or the worker is
+/// shutting down and the grace period is over.
+pub struct StopFlags<'a> {
+    pub lease_lost: &'a AtomicBool,
+    pub shutdown: &'a AtomicBool,
+}
+
+impl StopFlags<'_> {
+    fn check(&self) -> Result<(), TaskError> {
+        if self.lease_lost.load(Ordering::SeqCst) || self.shutdown.load(Ordering::SeqCst) {
+            Err(TaskError::Interrupted)
+        } else {
+            Ok(())
+        }
+    }
+}
+
+fn timings_json(t: &StageTimings) -> serde_json::Value {
+    serde_json::Value::Object(
+        t.stages
+            .iter()
+            .map(|(stage, ms)| (stage.clone(), serde_json::json!(ms)))
+            .collect(),
+    )
+}
+
+/// The spec the API stored with the clip.
+pub fn clip_spec(clip: &Clip) -> Result<ClipSpec, TaskError> {
+    serde_json::from_value(clip.metadata.clone())
+        .map_err(|e| TaskError::BadPayload(format!("clip {} spec: {e}", clip.id)))
+}
+
+fn sampling_of(spec: &ClipSpec) -> Sampling {
+    match spec.sampling {
+        crate::domain::spec::SamplingSpec::All => Sampling::All,
+        crate::domain::spec::SamplingSpec::EveryNth(n) => Sampling::EveryNth(n),
+        crate::domain::spec::SamplingSpec::Fps(f) => Sampling::Fps(f),
+    }
+}
+
+fn ground_truth(blobs: &Blobs, clip: &Clip) -> Result<Vec<RelativePose>, TaskError> {
+    let bytes = blobs.read_sync(&BlobKey::clip_file(clip.id, GROUND_TRUTH_FILE))?;
+    let text = String::from_utf8_lossy(&bytes);
+    parse_kitti_poses(&text).map_err(|e| TaskError::GroundTruth(e.to_string()))
+}
+
+/// Decodes the clip, extracts and stores features of every frame, and plans the pair batches.
+pub fn prepare(
+    compute: &mut Result<Box<dyn Compute>, String>,
+    blobs: &Blobs,
+    job: JobId,
+    clip: &Clip,
+    limits: &DecodeLimits,
+    stop: &StopFlags<'_>,
+) -> Result<Completion, TaskError> {
+    let spec = clip_spec(clip)?;
+    let mut timings = StageTimings::default();
+    let scratch = blobs.path(&BlobKey::job_dir(job)).join(DECODE_SCRATCH);
+    let _ = std::fs::remove_dir_all(&scratch);
+    std::fs::create_dir_all(&scratch)
+        .map_err(|e| TaskError::Io(format!("{}: {e}", scratch.display())))?;
+    let result = prepare_in(
+        compute,
+        blobs,
+        job,
+        clip,
+        &spec,
+        limits,
+        stop,
+        &scratch,
+        &mut timings,
+    );
+    let _ = std::fs::remove_dir_all(&scratch);
+    let (frame_count, pairs, intrinsics) = result?;
+    let follow_ups = pairs
+        .chunks(PAIRS_PER_TASK)
+        .map(|chunk| {
+            let batch = PairBatch {
+                intrinsics,
+                pairs: chunk.to_vec(),
+            };
+            Ok(NewTask {
+                kind: TaskKind::Pairs,
+                payload: serde_json::to_value(&batch)
+                    .map_err(|e| TaskError::BadPayload(e.to_string()))?,
+            })
+        })
+        .collect::<Result<Vec<_>, TaskError>>()?;
+    Ok(Completion {
+        follow_ups,
+        progress_total: Some(pairs.len() as u64),
+        frame_count: Some(frame_count),
+        task_timings: Some(timings_json(&timings)),
+        ..Completion::default()
+    })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn prepare_in(
+    compute: &mut Result<Box<dyn Compute>, String>,
+    blobs: &Blobs,
+    job: JobId,
+    clip: &Clip,
+    spec: &ClipSpec,
+    limits: &DecodeLimits,
+    stop: &StopFlags<'_>,
+    scratch: &Path,
+    timings: &mut StageTimings,
+) -> Result<(u32, Vec<PlannedPair>, crate::geometry::Intrinsics), TaskError> {
+    let clip_path = blobs.path(&BlobKey::clip_file(clip.id, CLIP_FILE));
+    let frames = timings.time("decode", || {
+        decode_clip(&clip_path, sampling_of(spec), scratch, limits)
+    })?;
+    let frame_count = frames.len() as u32;
+    // Plan and check the ground truth before the expensive part, so a bad request fails fast.
+    let planned: Vec<PlannedPair> = spec
+        .pairs
+        .pairs(frame_count)?
+        .into_iter()
+        .enumerate()
+        .map(|(index, [i, j])| PlannedPair {
+            index: index as u32,
+            i,
+            j,
+        })
+        .collect();
+    if spec.ground_truth {
+        let poses = ground_truth(blobs, clip)?;
+        let needed = frames
+            .iter()
+            .filter_map(|f| f.source_index)
+            .max()
+            .map_or(0, |m| m + 1);
+        if poses.len() < needed {
+            return Err(TaskError::GroundTruth(format!(
+                "ground_truth has {} poses; the clip's frames need {needed}",
+                poses.len()
+            )));
+        }
+    }
+    let compute = compute
+        .as_mut()
+        .map_err(|why| TaskError::PipelineUnavailable(why.clone()))?;
+    let mut size = None;
+    for (k, frame) in frames.iter().enumerate() {
+        stop.check()?;
+        let image = timings
+            .time("load", || load_gray(&frame.path))
+            .map_err(|source| TaskError::Frame { frame: k, source })?;
+        let dims = image.dimensions();
+        match size {
+            None => size = Some(dims),
+            Some(first) if first != dims => {
+                return Err(TaskError::FrameSize {
+                    frame: k,
+                    size: dims,
+                    first,
+                });
+            }
+            _ => {}
+        }
+        let (features, t) = compute
+            .extract(&image)
+            .map_err(|source| TaskError::Frame { frame: k, source })?;
+        timings.merge(&t);
+        blobs.put_sync(&BlobKey::features(job, k as u32), &features.to_bytes())?;
+    }
+    let (w, h) = size.unwrap_or((0, 0));
+    let intrinsics = spec.camera.intrinsics(w, h);
+    if !intrinsics.is_valid() {
+        return Err(TaskError::BadPayload(format!(
+            "intrinsics {intrinsics:?} are not valid"
+        )));
+    }
+    Ok((frame_count, planned, intrinsics))
+}
+
+/// Keypoints taking part in a match, each listed once, and matches indexing into those lists.
+fn match_record(a: &Features, b: &Features, estimate: &PairEstimate) -> MatchRecord {
+    let mut record = MatchRecord {
+        keypoints_i: Vec::new(),
+        keypoints_j: Vec::new(),
+        matches: Vec::with_capacity(estimate.matches.len()),
+        inliers: estimate.inliers.clone(),
+    };
+    let (mut index_i, mut index_j) = (HashMap::new(), HashMap::new());
+    for m in &estimate.matches {
+        let slot = |map: &mut HashMap<u32, u32>, list: &mut Vec<[f32; 2]>, f: &Features, k: u32| {
+            *map.entry(k).or_insert_with(|| {
+                let kp = f
+                    .keypoints
+                    .get(k as usize)
+                    .map_or([f32::NAN; 2], |kp| [kp.x, kp.y]);
+                list.push(kp);
+                (list.len() - 1) as u32
+            })
+        };
+        let ia = slot(&mut index_i, &mut record.keypoints_i, a, m.a);
+        let ib = slot(&mut index_j, &mut record.keypoints_j, b, m.b);
+        record.matches.push([ia, ib]);
+    }
+    record
+}
+
+/// Estimates one batch of pairs from the features stored by prepare.
+pub fn pairs(
+    compute: &mut Result<Box<dyn Compute>, String>,
+    blobs: &Blobs,
+    job: JobId,
+    batch: &PairBatch,
+    stop: &StopFlags<'_>,
+) -> Result<Completion, TaskError> {
+    let compute = compute
+        .as_mut()
+        .map_err(|why| TaskError::PipelineUnavailable(why.clone()))?;
+    let mut cache: BTreeMap<u32, Features> = BTreeMap::new();
+    let mut timings = StageTimings::default();
+    let mut results = Vec::with_capacity(batch.pairs.len());
+    for pair in &batch.pairs {
+        stop.check()?;
+        for frame in [pair.i, pair.j] {
+            if let std::collections::btree_map::Entry::Vacant(slot) = cache.entry(frame) {
+                let bytes = blobs.read_sync(&BlobKey::features(job, frame))?;
+                let features = Features::from_bytes(&bytes).map_err(|source| TaskError::Frame {
+                    frame: frame as usize,
+                    source,
+                })?;
+                slot.insert(features);
+            }
+        }
+        let (a, b) = (&cache[&pair.i], &cache[&pair.j]);
+        let estimate = compute.estimate_pair(a, b, &batch.intrinsics, &batch.intrinsics);
+        timings.merge(&estimate.timings);
+        let record = PairRecord {
+            pose: estimate
+                .pose
+                .as_ref()
+                .map(|p| PoseRecord::from_pose(&p.with_unit_translation())),
+            prior: estimate.prior.as_ref().map(PoseRecord::from_pose),
+            confidence: estimate.confidence,
+            num_inliers: estimate.num_inliers as u32,
+            num_matches: estimate.matches.len() as u32,
+            failure: estimate.failure.clone(),
+            timings: estimate.timings.stages.clone(),
+        };
+        let matches = match_record(a, b, &estimate);
+        let json = |v: serde_json::Result<serde_json::Value>| {
+            v.map_err(|e| TaskError::BadPayload(e.to_string()))
+        };
+        results.push(PairResult {
+            job_id: job,
+            pair_index: pair.index,
+            frame_i: pair.i,
+            frame_j: pair.j,
+            result: json(serde_json::to_value(&record))?,
+            matches: Some(json(serde_json::to_value(&matches))?),
+        });
+    }
+    Ok(Completion {
+        pair_results: results,
+        task_timings: Some(timings_json(&timings)),
+        ..Completion::default()
+    })
+}
+
+/// Chains camera poses from frame 0 through successful pairs: each frame is reached from the
+/// closest already-reached earlier frame. Returns world-to-camera `T_k_0` per reached frame.
+pub fn chain_trajectory(
+    frame_count: u32,
+    pairs: &[(PlannedPair, RelativePose)],
+) -> BTreeMap<u32, RelativePose> {
+    let mut reached = BTreeMap::new();
+    if frame_count == 0 {
+        return reached;
+    }
+    reached.insert(0, RelativePose::identity());
+    // Forward form (earlier → later frame) of each pair: T_later_earlier.
+    let mut into: BTreeMap<u32, Vec<(u32, RelativePose)>> = BTreeMap::new();
+    for (p, pose) in pairs {
+        let (from, to, t) = if p.i < p.j {
+            (p.i, p.j, *pose)
+        } else {
+            (p.j, p.i, pose.inverse())
+        };
+        into.entry(to)
+            .or_default()
+            .push((from, t.with_unit_translation()));
+    }
+    for (to, mut sources) in into {
+        sources.sort_by_key(|(from, _)| std::cmp::Reverse(*from));
+        if let Some((from, t_to_from)) = sources.iter().find(|(from, _)| reached.contains_key(from))
+        {
+            let t_from_0 = reached[from];
+            reached.insert(to, t_to_from.compose(&t_from_0));
+        }
+    }
+    reached
+}
+
+fn trajectory_points(chain: &BTreeMap<u32, RelativePose>) -> Vec<TrajectoryPoint> {
+    chain
+        .iter()
+        .map(|(&frame, t_k_0)| {
+            let t_w_k = t_k_0.inverse();
+            let p = t_w_k.translation;
+            TrajectoryPoint {
+                frame,
+                rotation_wxyz: t_w_k.quaternion_wxyz(),
+                position: [p.x, p.y, p.z],
+            }
+        })
+        .collect()
+}
+
+/// Everything finalize reads from the store, gathered by the async side.
+pub struct FinalizeInput {
+    pub clip: Clip,
+    pub results: Vec<PairResult>,
+    pub tasks: Vec<Task>,
+}
+
+/// Trajectory, metrics (when ground truth came with the clip) and the job's summed timings.
+pub fn finalize(blobs: &Blobs, input: &FinalizeInput) -> Result<Completion, TaskError> {
+    let spec = clip_spec(&input.clip)?;
+    let mut ok_pairs = Vec::new();
+    let mut records = Vec::with_capacity(input.results.len());
+    for row in &input.results {
+        let record: PairRecord = serde_json::from_value(row.result.clone())
+            .map_err(|e| TaskError::BadPayload(format!("pair {}: {e}", row.pair_index)))?;
+        let planned = PlannedPair {
+            index: row.pair_index,
+            i: row.frame_i,
+            j: row.frame_j,
+        };
+        if let Some(pose) = &record.pose {
+            ok_pairs.push((planned, pose.to_pose()));
+        }
+        records.push((planned, record));
+    }
+    let frame_count = input.clip.frame_count.unwrap_or(0);
+    let trajectory = trajectory_points(&chain_trajectory(frame_count, &ok_pairs));
+    let metrics = if spec.ground_truth {
+        let gt = ground_truth(blobs, &input.clip)?;
+        Some(metrics(&spec, &gt, &records)?)
+    } else {
+        None
+    };
+    let mut job_timings: BTreeMap<String, f64> = BTreeMap::new();
+    for t in input.tasks.iter().filter_map(|t| t.timings.as_ref()) {
+        if let Some(map) = t.as_object() {
+            for (stage, ms) in map {
+                *job_timings.entry(stage.clone()).or_insert(0.0) += ms.as_f64().unwrap_or(0.0);
+            }
+        }
+    }
+    let json = |v: serde_json::Result<serde_json::Value>| {
+        v.map_err(|e| TaskError::BadPayload(e.to_string()))
+    };
+    Ok(Completion {
+        trajectory: Some(json(serde_json::to_value(&trajectory))?),
+        metrics: metrics
+            .map(|m| json(serde_json::to_value(&m)))
+            .transpose()?,
+        job_timings: Some(json(serde_json::to_value(&job_timings))?),
+        ..Completion::default()
+    })
+}
+
+/// Per-pair errors against ground truth and their AUC; failed pairs count as infinite error.
+pub fn metrics(
+    spec: &ClipSpec,
+    gt_w_from_k: &[RelativePose],
+    records: &[(PlannedPair, PairRecord)],
+) -> Result<MetricsRecord, TaskError> {
+    let mut per_pair = Vec::with_capacity(records.len());
+    let mut errors = Vec::with_capacity(records.len());
+    for (p, record) in records {
+        let source = |k: u32| {
+            spec.sampling
+                .source_index(k as usize)
+                .and_then(|s| gt_w_from_k.get(s))
+                .ok_or_else(|| {
+                    TaskError::GroundTruth(format!("no ground-truth pose for frame {k}"))
+                })
+        };
+        let (t_w_i, t_w_j) = (source(p.i)?, source(p.j)?);
+        let gt_j_i = t_w_j.inverse().compose(t_w_i);
+        let err = record
+            .pose
+            .as_ref()
+            .map(|pose| pose.to_pose().error_against(&gt_j_i));
+        errors.push(err.map_or(f64::INFINITY, |e| e.max_deg()));
+        per_pair.push(PairMetric {
+            index: p.index,
+            frames: [p.i, p.j],
+            rotation_deg: err.map(|e| e.rotation_deg),
+            translation_deg: err.map(|e| e.translation_deg),
+            error_deg: err.map(|e| e.max_deg()),
+        });
+    }
+    let auc = pose_auc(&errors, &AUC_THRESHOLDS_DEG);
+    Ok(MetricsRecord {
+        auc5: auc[0],
+        auc10: auc[1],
+        auc20: auc[2],
+        pairs: records.len() as u32,
+        failures: records.iter().filter(|(_, r)| r.pose.is_none()).count() as u32,
+        per_pair,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Rotation3, Vector3};
+
+    fn step(yaw: f64) -> RelativePose {
+        RelativePose::new(
+            Rotation3::from_euler_angles(0.0, yaw, 0.0),
+            Vector3::new(0.0, 0.0, -1.0),
+        )
+    }
+
+    #[test]
+    fn trajectory_chains_consecutive_pairs_and_skips_unreachable_frames() {
+        let p = |index, i, j| PlannedPair { index, i, j };
+        let pairs = vec![
+            (p(0, 0, 1), step(0.1)),
+            (p(1, 1, 2), step(0.1)),
+            (p(2, 3, 4), step(0.0)),
+        ];
+        let chain = chain_trajectory(5, &pairs);
+        assert_eq!(chain.keys().copied().collect::<Vec<_>>(), vec![0, 1, 2]);
+        let expected = step(0.1).compose(&step(0.1));
+        // Two f64 compositions: exact to rounding.
+        assert!(chain[&2].error_against(&expected).max_deg() < 1e-9);
+    }
+
+    #[test]
+    fn trajectory_uses_reversed_pairs_through_their_inverse() {
+        let pairs = vec![(
+            PlannedPair {
+                index: 0,
+                i: 1,
+                j: 0,
+            },
+            step(0.2).inverse(),
+        )];
+        let chain = chain_trajectory(2, &pairs);
+        assert!(chain[&1].error_against(&step(0.2)).max_deg() < 1e-9);
+    }
+}
