@@ -14,9 +14,13 @@ pub fn read_poses(path: &Path) -> Result<Vec<RelativePose>, DatasetError> {
     parse_poses(&read_text(path)?, &path.display().to_string())
 }
 
+///
+/// Line k is frame k, so a blank line before the last pose would shift every later frame: it is an
+/// error, not skipped (trailing blank lines are fine).
 pub fn parse_poses(text: &str, file: &str) -> Result<Vec<RelativePose>, DatasetError> {
     let mut poses = Vec::new();
-    for (line_no, line) in content_lines(text) {
+    for (i, line) in text.trim_end().lines().enumerate() {
+        let (line_no, line) = (i + 1, line.trim());
         let fields: Vec<&str> = line.split_whitespace().collect();
         if fields.len() != 12 {
             return Err(DatasetError::Malformed {
@@ -145,6 +149,18 @@ mod tests {
             .to_string();
         assert!(e.contains("field 12"), "{e}");
         assert!(parse_poses("", "p").is_err());
+        let e =
+            parse_poses("1 0 0 0 0 1 0 0 0 0 1 0\n\n1 0 0 0 0 1 0 0 0 0 1 0\n", "p").unwrap_err();
+        assert!(
+            e.to_string().contains("p:2") && e.to_string().contains("0 fields"),
+            "{e}"
+        );
+        assert_eq!(
+            parse_poses("1 0 0 0 0 1 0 0 0 0 1 0\n\n\n", "p")
+                .unwrap()
+                .len(),
+            1
+        );
         assert!(parse_times("0.1\n0.2 3\n", "t")
             .unwrap_err()
             .to_string()

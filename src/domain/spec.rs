@@ -266,7 +266,10 @@ pub struct GroundTruthError {
 pub fn parse_kitti_poses(text: &str) -> Result<Vec<RelativePose>, GroundTruthError> {
     let text = text.trim_end();
     if text.is_empty() {
-        return Err(GroundTruthError { line: 1, why: "the file is empty".into() });
+        return Err(GroundTruthError {
+            line: 1,
+            why: "the file is empty".into(),
+        });
     }
     text.lines()
         .enumerate()
@@ -274,7 +277,10 @@ pub fn parse_kitti_poses(text: &str) -> Result<Vec<RelativePose>, GroundTruthErr
             let err = |why: String| GroundTruthError { line: k + 1, why };
             let values: Vec<f64> = line
                 .split_whitespace()
-                .map(|v| v.parse::<f64>().map_err(|_| err(format!("`{v}` is not a number"))))
+                .map(|v| {
+                    v.parse::<f64>()
+                        .map_err(|_| err(format!("`{v}` is not a number")))
+                })
                 .collect::<Result<_, _>>()?;
             let values: [f64; 12] = values
                 .try_into()

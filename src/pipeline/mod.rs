@@ -240,7 +240,10 @@ fn new_extractor(
 ) -> Result<Box<dyn FeatureExtractor>, PipelineError> {
     match kind {
         FeatureKind::Sift => {
-            let options = sift::SiftOptions { max_keypoints, ..Default::default() };
+            let options = sift::SiftOptions {
+                max_keypoints,
+                ..Default::default()
+            };
             Ok(Box::new(sift::SiftExtractor::new(options)?))
         }
         FeatureKind::Learned => Err(PipelineError::ModeUnavailable {
