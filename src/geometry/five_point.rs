@@ -14,6 +14,14 @@ use nalgebra::{Matrix3, SMatrix, Vector3};
 
 use super::sturm;
 
+/// Unit vector of the Householder reflection that mixes the null-space basis: (1, 2, 3, 4)/√30.
+const MIX_HOUSEHOLDER: [f64; 4] = [
+    0.18257418583505536,
+    0.3651483716701107,
+    0.5477225575051661,
+    0.7302967433402214,
+];
+
 /// At most ten real solutions (the degree of the determinant polynomial).
 pub const MAX_SOLUTIONS: usize = 10;
 /// Pivots below this magnitude mean the five constraints are (numerically) dependent.
@@ -106,7 +114,7 @@ pub fn essential_five_point(
         if !(v.z.abs() > MIN_NULL_VECTOR_Z_REL * v.norm()) {
             continue;
         }
-        let (x, y) = (v.x / v.z, v.y / v.z);
+        let (x, y, z) = polish(&m, v.x / v.z, v.y / v.z, z);
         let mut em = Matrix3::zeros();
         for r in 0..3 {
             for c in 0..3 {
@@ -121,6 +129,137 @@ pub fn essential_five_point(
         }
     }
     out
+}
+
+/// Gauss-Newton on the ten original cubic constraints `M · monomials(x, y, z) = 0`. The root of
+/// the determinant and the elimination lose digits for clustered roots or a poorly conditioned
+/// 10×10 block; the original system does not share that conditioning, so a few steps restore
+/// full precision (quadratic convergence from the close start). Keeps the start if a step fails.
+fn polish(m: &SMatrix<f64, 10, 20>, x0: f64, y0: f64, z0: f64) -> (f64, f64, f64) {
+    let (mut x, mut y, mut z) = (x0, y0, z0);
+    for _ in 0..POLISH_STEPS {
+        let mon = monomials(x, y, z);
+        let f = m * mon;
+        let (dx, dy, dz) = monomial_gradients(x, y, z);
+        let j = nalgebra::SMatrix::<f64, 10, 3>::from_columns(&[m * dx, m * dy, m * dz]);
+        let jtj = j.transpose() * j;
+        let jtf = j.transpose() * f;
+        let Some(step) = jtj.lu().solve(&(-jtf)) else {
+            break;
+        };
+        if !step.iter().all(|v| v.is_finite()) {
+            break;
+        }
+        x += step[0];
+        y += step[1];
+        z += step[2];
+        if step.norm() <= POLISH_TOLERANCE * (1.0 + x.abs() + y.abs() + z.abs()) {
+            break;
+        }
+    }
+    (x, y, z)
+}
+
+/// Gauss-Newton steps of the solution polish (two suffice from a root the Sturm step found).
+const POLISH_STEPS: usize = 3;
+const POLISH_TOLERANCE: f64 = 1e-13;
+
+fn monomials(x: f64, y: f64, z: f64) -> nalgebra::SVector<f64, 20> {
+    nalgebra::SVector::<f64, 20>::from([
+        x * x * x,
+        y * y * y,
+        x * x * y,
+        x * y * y,
+        x * x * z,
+        x * x,
+        y * y * z,
+        y * y,
+        x * y * z,
+        x * y,
+        x * z * z,
+        x * z,
+        x,
+        y * z * z,
+        y * z,
+        y,
+        z * z * z,
+        z * z,
+        z,
+        1.0,
+    ])
+}
+
+type Mon = nalgebra::SVector<f64, 20>;
+
+/// Partial derivatives of [`monomials`] with respect to x, y and z.
+fn monomial_gradients(x: f64, y: f64, z: f64) -> (Mon, Mon, Mon) {
+    let dx = Mon::from([
+        3.0 * x * x,
+        0.0,
+        2.0 * x * y,
+        y * y,
+        2.0 * x * z,
+        2.0 * x,
+        0.0,
+        0.0,
+        y * z,
+        y,
+        z * z,
+        z,
+        1.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+    ]);
+    let dy = Mon::from([
+        0.0,
+        3.0 * y * y,
+        x * x,
+        2.0 * x * y,
+        0.0,
+        0.0,
+        2.0 * y * z,
+        2.0 * y,
+        x * z,
+        x,
+        0.0,
+        0.0,
+        0.0,
+        z * z,
+        z,
+        1.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+    ]);
+    let dz = Mon::from([
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        x * x,
+        0.0,
+        y * y,
+        0.0,
+        x * y,
+        0.0,
+        2.0 * x * z,
+        x,
+        0.0,
+        2.0 * y * z,
+        y,
+        0.0,
+        3.0 * z * z,
+        2.0 * z,
+        1.0,
+        0.0,
+    ]);
+    (dx, dy, dz)
 }
 
 /// Four 9-vectors (row-major E) spanning the null space of the 5×9 epipolar constraint matrix,
@@ -193,7 +332,21 @@ fn null_space(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> Option<[[f64; 9]; 4]> {
         }
         basis[i].iter_mut().for_each(|v| *v /= n);
     }
-    Some(basis)
+    // Mix the orthonormal basis by a fixed generic orthogonal 4×4 (a Householder reflection).
+    // Street scenes have structured E (forward t makes E₂₂ ≈ 0), and the pivoting aligns the basis
+    // with that structure: without the mix, E often has a tiny W-component, which makes (x, y, z)
+    // huge and the 10×10 elimination singular (seen on ~5 % of street samples).
+    let v = MIX_HOUSEHOLDER;
+    let mut mixed = [[0.0; 9]; 4];
+    for (j, out) in mixed.iter_mut().enumerate() {
+        for (i, b) in basis.iter().enumerate() {
+            let h = if i == j { 1.0 } else { 0.0 } - 2.0 * v[i] * v[j];
+            for k in 0..9 {
+                out[k] += h * b[k];
+            }
+        }
+    }
+    Some(mixed)
 }
 
 type Lin = [f64; 4]; // x, y, z, 1

@@ -152,10 +152,11 @@ pub struct RansacReport {
     pub pose: RelativePose,
     /// `[t]x R` of `pose`.
     pub essential: Matrix3<f64>,
-    /// Sampson distance below the threshold under the final model.
+    /// Sampson distance below the threshold under the final model and in front of both cameras.
     pub inliers: Vec<bool>,
     pub num_inliers: usize,
-    /// Inliers in front of both cameras under `pose` (the cheirality count of the decomposition).
+    /// Correspondences within the Sampson threshold that are in front of both cameras under
+    /// `pose` (the cheirality count that chose the decomposition; equals `num_inliers`).
     pub num_in_front: usize,
     /// Minimal samples drawn.
     pub iterations: usize,
@@ -241,12 +242,16 @@ impl Estimator for RelativePoseEstimator<'_> {
 
     fn refine(&mut self, model: &mut EssentialModel, residuals_sq: &[f64], threshold_sq: f64) {
         let candidate_sq = LO_CANDIDATE_FACTOR_SQ * threshold_sq;
+        // Candidates must also lie in front of both cameras (as PoseLib's `get_inliers`): in
+        // forward motion about half of the outliers near an epipolar line triangulate behind one.
+        let (ba, bb) = self.data.bearings();
+        let pose = model.pose;
         self.lo_indices.clear();
         self.lo_indices.extend(
             residuals_sq
                 .iter()
                 .enumerate()
-                .filter(|(_, r)| **r < candidate_sq)
+                .filter(|(i, r)| **r < candidate_sq && in_front(&pose, &ba[*i], &bb[*i]))
                 .map(|(i, _)| i),
         );
         let options = RefineOptions {
@@ -306,8 +311,17 @@ pub fn estimate_relative_pose_with<C: Consensus<EssentialModel>>(
     let mut residuals = vec![0.0; data.len()];
     let mut model = outcome.model;
     data.sampson_distances_sq(&model.essential, &mut residuals);
-    let mut inliers: Vec<bool> = residuals.iter().map(|r| *r < threshold_sq).collect();
-    let mut indices: Vec<usize> = (0..data.len()).filter(|i| inliers[*i]).collect();
+    let (ba, bb) = data.bearings();
+    let mut inliers = vec![false; data.len()];
+    let mut indices = Vec::with_capacity(data.len());
+    select_inliers(
+        data,
+        &model.pose,
+        &residuals,
+        threshold_sq,
+        &mut inliers,
+        &mut indices,
+    );
     // Final polish (PoseLib's bundle step): Cauchy LM on the inliers of the RANSAC winner.
     if options.local_optimization && indices.len() > needed {
         let polish = RefineOptions {
@@ -319,24 +333,28 @@ pub fn estimate_relative_pose_with<C: Consensus<EssentialModel>>(
         if refine_relative_pose(data, &indices, &mut model.pose, &polish) > 0 {
             model.essential = model.pose.essential();
             data.sampson_distances_sq(&model.essential, &mut residuals);
-            for (flag, r) in inliers.iter_mut().zip(&residuals) {
-                *flag = *r < threshold_sq;
-            }
-            indices.clear();
-            indices.extend((0..data.len()).filter(|i| inliers[*i]));
         }
     }
+    // Cheirality on the Sampson inliers picks among the four decompositions of the final E.
+    let sampson_inliers: Vec<bool> = residuals.iter().map(|r| *r < threshold_sq).collect();
+    let (pose, num_in_front) =
+        pose_from_essential(&model.essential, ba, bb, Some(&sampson_inliers))
+            .ok_or(GeometryError::NoModelFound)?;
+    select_inliers(
+        data,
+        &pose,
+        &residuals,
+        threshold_sq,
+        &mut inliers,
+        &mut indices,
+    );
     let score = consensus.score(&residuals, threshold_sq);
-    // Cheirality on the inliers picks among the four decompositions of the final E.
-    let (ba, bb) = data.bearings();
-    let (pose, num_in_front) = pose_from_essential(&model.essential, ba, bb, Some(&inliers))
-        .ok_or(GeometryError::NoModelFound)?;
     let low_parallax =
         median_parallax_px(data, &pose, &indices).is_none_or(|p| p < LOW_PARALLAX_PX);
     Ok(RansacReport {
         essential: pose.essential(),
         pose,
-        num_inliers: score.num_inliers,
+        num_inliers: indices.len(),
         inliers,
         num_in_front,
         iterations: outcome.iterations,
@@ -344,6 +362,25 @@ pub fn estimate_relative_pose_with<C: Consensus<EssentialModel>>(
         low_parallax,
         top_hypotheses: outcome.top,
     })
+}
+
+/// Inliers: Sampson distance below the threshold and in front of both cameras under `pose`.
+fn select_inliers(
+    data: &Correspondences,
+    pose: &RelativePose,
+    residuals_sq: &[f64],
+    threshold_sq: f64,
+    mask: &mut [bool],
+    indices: &mut Vec<usize>,
+) {
+    let (ba, bb) = data.bearings();
+    indices.clear();
+    for (i, flag) in mask.iter_mut().enumerate() {
+        *flag = residuals_sq[i] < threshold_sq && in_front(pose, &ba[i], &bb[i]);
+        if *flag {
+            indices.push(i);
+        }
+    }
 }
 
 /// Median over `indices` of the pixel distance between `x_b` and `x_a` moved by the rotation only
