@@ -29,7 +29,6 @@ fn road(s: f64, d: f64, fp: f64, l: &RoadLayout, seed: u32) -> f64 {
     // Patches of newer asphalt.
     let patch = value_noise(s / 9.0, d / 4.0, seed ^ 5);
     a -= 0.05 * filtered_step(0.72, patch, fp / 4.0);
-    let wear = 0.85 + 0.3 * fbm(s, d, 1.5, 3, fp, seed ^ 11);
     let mut paint = filtered_band(
         l.centre_line - 0.5 * PAINT_W_M,
         l.centre_line + 0.5 * PAINT_W_M,
@@ -43,6 +42,10 @@ fn road(s: f64, d: f64, fp: f64, l: &RoadLayout, seed: u32) -> f64 {
     let strip = filtered_band(l.road_left + 0.2, l.lane_left, d, fp)
         + filtered_band(l.lane_right, l.road_right - 0.2, d, fp);
     paint += strip * periodic_lines(s, 6.0, PAINT_W_M, fp);
+    if paint <= 0.0 {
+        return a;
+    }
+    let wear = 0.85 + 0.3 * fbm(s, d, 1.5, 3, fp, seed ^ 11);
     a + (PAINT * wear - a) * paint.clamp(0.0, 1.0)
 }
 
@@ -159,7 +162,7 @@ fn material_albedo(m: &Material, hit: &SurfaceHit, fp: f64, scene: &Scene) -> f6
             0.6 + 0.1 * fbm(u, v, 0.4, 4, fp, seed ^ 41) - 0.3 * periodic_lines(u, 1.0, 0.02, fp)
         }
         Material::Verge => {
-            let grass = 0.3 + 0.2 * fbm(u, v, 2.5, 8, fp, seed ^ 51);
+            let grass = 0.3 + 0.2 * fbm(u, v, 2.5, 7, fp, seed ^ 51);
             let dirt = filtered_step(0.6, value_noise(u / 6.0, v / 6.0, seed ^ 52), fp / 6.0);
             grass + 0.12 * dirt
         }

@@ -22,17 +22,14 @@ const PHOTO_MIP_LEVELS: usize = 6;
 /// Largest photo side kept (px); larger photos are box-downsampled first.
 const PHOTO_MAX_SIDE: u32 = 1600;
 
-/// 32-bit integer hash (lowbias32 by C. Wellons): good avalanche, cheap.
+/// 32-bit lattice hash: multiply-combine, then one xorshift-multiply-xorshift round (cheap; the
+/// textures need decorrelated lattice values, not cryptographic quality).
 #[inline]
 pub fn hash3(x: i32, y: i32, seed: u32) -> u32 {
-    let mut h = (x as u32).wrapping_mul(0x8da6_b343)
-        ^ (y as u32).wrapping_mul(0xd816_3841)
-        ^ seed.wrapping_mul(0xcb1a_b31f);
+    let mut h = (x as u32).wrapping_mul(0x8da6_b343) ^ (y as u32).wrapping_mul(0xd816_3841) ^ seed;
     h ^= h >> 16;
     h = h.wrapping_mul(0x7feb_352d);
     h ^= h >> 15;
-    h = h.wrapping_mul(0x846c_a68b);
-    h ^= h >> 16;
     h
 }
 
@@ -40,6 +37,14 @@ pub fn hash3(x: i32, y: i32, seed: u32) -> u32 {
 #[inline]
 pub fn hash01(x: i32, y: i32, seed: u32) -> f64 {
     (hash3(x, y, seed) >> 8) as f64 * (1.0 / 16_777_216.0)
+}
+
+/// `floor` without a libm call (the baseline x86-64 target has no SSE4.1 rounding); exact for
+/// |x| < 2^31, which texture coordinates in metres always are.
+#[inline]
+fn floor_i32(x: f64) -> i32 {
+    let i = x as i32;
+    i - i32::from((i as f64) > x)
 }
 
 #[inline]
@@ -50,13 +55,12 @@ fn smooth(t: f64) -> f64 {
 /// Smooth value noise in [0, 1), lattice spacing 1.
 #[inline]
 pub fn value_noise(x: f64, y: f64, seed: u32) -> f64 {
-    let (fx, fy) = (x.floor(), y.floor());
-    let (ix, iy) = (fx as i32, fy as i32);
-    let (tx, ty) = (smooth(x - fx), smooth(y - fy));
+    let (ix, iy) = (floor_i32(x), floor_i32(y));
+    let (tx, ty) = (smooth(x - ix as f64), smooth(y - iy as f64));
     let a = hash01(ix, iy, seed);
-    let b = hash01(ix + 1, iy, seed);
-    let c = hash01(ix, iy + 1, seed);
-    let d = hash01(ix + 1, iy + 1, seed);
+    let b = hash01(ix.wrapping_add(1), iy, seed);
+    let c = hash01(ix, iy.wrapping_add(1), seed);
+    let d = hash01(ix.wrapping_add(1), iy.wrapping_add(1), seed);
     let top = a + (b - a) * tx;
     let bottom = c + (d - c) * tx;
     top + (bottom - top) * ty
@@ -74,15 +78,15 @@ fn detail_weight(wavelength: f64, fp: f64) -> f64 {
 pub fn fbm(u: f64, v: f64, wavelength: f64, octaves: u32, fp: f64, seed: u32) -> f64 {
     let mut sum = 0.0;
     let mut amp = 0.5;
-    let mut wl = wavelength;
+    let mut freq = 1.0 / wavelength;
     for o in 0..octaves {
-        let w = detail_weight(wl, fp);
+        let w = detail_weight(1.0 / freq, fp);
         if w <= 0.0 {
             break;
         }
-        sum += amp * w * (value_noise(u / wl, v / wl, seed.wrapping_add(o * 7919)) - 0.5);
+        sum += amp * w * (value_noise(u * freq, v * freq, seed.wrapping_add(o * 7919)) - 0.5);
         amp *= 0.55;
-        wl *= 0.5;
+        freq *= 2.0;
     }
     sum
 }
