@@ -36,6 +36,8 @@ const GRID_CELL_M: f64 = 16.0;
 const CLEARANCE_SLACK_M: f64 = 0.8;
 /// Footprints are shrunk by this much (m) before the overlap test (touching is fine).
 const OVERLAP_SHRINK_M: f64 = 0.15;
+/// Probability that a parking slot holds a car.
+const PARKED_CAR_PROB: f64 = 0.4;
 /// Kerb height (m).
 const KERB_H_M: f64 = 0.14;
 
@@ -545,15 +547,22 @@ impl Builder<'_> {
                 let d = side * (edge + l.sidewalk_w + self.rng.gen_range(0.8..3.0));
                 let trunk_h = self.rng.gen_range(2.0..3.5);
                 if self.cuboid(s, d, 0.0, 0.35, 0.35, trunk_h + 0.5, Material::Bark, true) {
-                    let r = self.rng.gen_range(1.4..2.6);
+                    // Crown: two or three overlapping blobs, so the outline is irregular.
+                    let r = self.rng.gen_range(1.2..2.2);
                     let st = self.track.station_at(s);
-                    let centre = st.point(d, KERB_H_M + trunk_h + 0.7 * r);
                     let seed = self.rng.gen();
-                    self.prims.push(Prim {
-                        shape: Shape::Sphere { centre, radius: r },
-                        material: Material::Foliage { seed },
-                        dynamic: false,
-                    });
+                    for _ in 0..self.rng.gen_range(2..=3) {
+                        let rr = r * self.rng.gen_range(0.6..1.0);
+                        let centre = st.point(
+                            d + self.rng.gen_range(-0.6..0.6) * r,
+                            KERB_H_M + trunk_h + r * self.rng.gen_range(0.5..1.2),
+                        ) + st.tangent * (self.rng.gen_range(-0.6..0.6) * r);
+                        self.prims.push(Prim {
+                            shape: Shape::Sphere { centre, radius: rr },
+                            material: Material::Foliage { seed },
+                            dynamic: false,
+                        });
+                    }
                 }
             }
             s += self.rng.gen_range(6.0..18.0);
@@ -585,7 +594,7 @@ impl Builder<'_> {
             let mut s = s_lo + self.rng.gen_range(0.0..8.0);
             while s < s_hi {
                 let len = self.rng.gen_range(3.9..4.9);
-                if self.rng.gen_bool(0.6) {
+                if self.rng.gen_bool(PARKED_CAR_PROB) {
                     let width = self.rng.gen_range(1.7..1.95);
                     let d = side * (edge - 1.15);
                     let base = self.rng.gen_range(0.1..0.9);

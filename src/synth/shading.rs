@@ -200,7 +200,7 @@ fn material_albedo(m: &Material, hit: &SurfaceHit, fp: f64, scene: &Scene) -> f6
         Material::CarCabin { base } => {
             let glass = filtered_band(0.06, 0.5, v, fp);
             let b = *base as f64;
-            b + (0.12 + 0.1 * value_noise(u, v * 3.0, seed) - b) * glass
+            b + (0.15 + 0.2 * value_noise(u * 0.7, v * 2.0, seed) - b) * glass
         }
         Material::Marker => 1.0,
         Material::MarkerBacking => 0.0,
