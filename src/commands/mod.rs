@@ -10,6 +10,7 @@ mod estimate;
 mod eval;
 mod migrate;
 mod openapi;
+mod parse;
 mod relpose;
 mod serve;
 mod synth;
