@@ -63,12 +63,32 @@ pub fn describe(
     let x_hi = (cx + radius).min(w as isize - 1);
     let y_lo = (cy - radius).max(0);
     let y_hi = (cy + radius).min(h as isize - 1);
+    // Inside the window means |c_rot|, |r_rot| < (d + 1)/2 cells: per row, two slabs in j whose
+    // intersection is an interval. Looping over it (widened by a pixel against rounding, the exact
+    // test stays in the loop) skips the half of the bounding square that lies outside.
+    let limit = (d + 1.0) / 2.0;
+    let slab = |a: f32, b: f32| -> (f32, f32) {
+        // Solutions of |a·dj + b| < limit.
+        if a.abs() < 1e-12 {
+            return if b.abs() < limit { (f32::NEG_INFINITY, f32::INFINITY) } else { (1.0, -1.0) };
+        }
+        let (p, q) = ((-limit - b) / a, (limit - b) / a);
+        (p.min(q), p.max(q))
+    };
     for r in y_lo..=y_hi {
         let i = r - cy;
         let di = i as f32 - fy;
         let weight_row = wy[(i + radius) as usize];
         let (mags, oris) = (magnitude.row(r as usize), orientation.row(r as usize));
-        for c in x_lo..=x_hi {
+        let (c_lo, c_hi) = slab(cos_t, -di * sin_t);
+        let (r_lo, r_hi) = slab(sin_t, di * cos_t);
+        let (lo, hi) = (c_lo.max(r_lo) + fx, c_hi.min(r_hi) + fx);
+        if lo > hi {
+            continue;
+        }
+        let j_lo = (lo.max(-(radius as f32)) as isize - 1).max(x_lo - cx);
+        let j_hi = (hi.min(radius as f32) as isize + 1).min(x_hi - cx);
+        for c in cx + j_lo..=cx + j_hi {
             let j = c - cx;
             let dj = j as f32 - fx;
             let c_rot = dj * cos_t - di * sin_t;
@@ -80,9 +100,11 @@ pub fn describe(
             }
             let m = mags[c as usize] * weight_row * wx[(j + radius) as usize];
             let obin = (oris[c as usize] - angle) * BINS as f32;
-            // Offsets keep the truncations on positive numbers, where `as` is floor.
-            let r0 = (rbin + 1.0) as isize - 1;
-            let c0 = (cbin + 1.0) as isize - 1;
+            // Offsets keep the truncations on positive numbers, where `as` is floor; the `min`
+            // catches `rbin + 1` rounding up to `d + 1` in f32 when rbin is just below d.
+            let last = WIDTH as isize - 1;
+            let r0 = ((rbin + 1.0) as isize - 1).min(last);
+            let c0 = ((cbin + 1.0) as isize - 1).min(last);
             let o0 = (obin + BINS as f32) as isize - BINS as isize;
             let (rf, cf, of) = (rbin - r0 as f32, cbin - c0 as f32, obin - o0 as f32);
             let o0 = o0.rem_euclid(BINS as isize) as usize;

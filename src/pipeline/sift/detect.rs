@@ -50,27 +50,19 @@ pub struct Extremum {
     pub response: f32,
 }
 
-/// Is `v = dog[1](x, y)` ≥ (or ≤, for minima) all 26 neighbours? (OpenCV's non-strict test.)
+/// Is `v = cur(x, y)` ≥ (or ≤, for minima) all 26 neighbours? (OpenCV's non-strict test.)
+/// The current layer's row comes first: it rejects most pixels after one or two comparisons.
 #[inline]
 fn is_extremum(prev: &Plane, cur: &Plane, next: &Plane, x: usize, y: usize, v: f32) -> bool {
     let w = cur.width;
-    let planes = [prev, cur, next];
+    let i = y * w + x;
+    let offsets = [i - 1, i + 1, i - w - 1, i - w, i - w + 1, i + w - 1, i + w, i + w + 1];
     if v > 0.0 {
-        planes.iter().all(|p| {
-            (y - 1..=y + 1).all(|yy| {
-                p.data[yy * w + x - 1..=yy * w + x + 1]
-                    .iter()
-                    .all(|&n| v >= n)
-            })
-        })
+        offsets.iter().all(|&o| v >= cur.data[o])
+            && [prev, next].iter().all(|p| v >= p.data[i] && offsets.iter().all(|&o| v >= p.data[o]))
     } else {
-        planes.iter().all(|p| {
-            (y - 1..=y + 1).all(|yy| {
-                p.data[yy * w + x - 1..=yy * w + x + 1]
-                    .iter()
-                    .all(|&n| v <= n)
-            })
-        })
+        offsets.iter().all(|&o| v <= cur.data[o])
+            && [prev, next].iter().all(|p| v <= p.data[i] && offsets.iter().all(|&o| v <= p.data[o]))
     }
 }
 
@@ -212,7 +204,10 @@ pub fn scan_rows(
         let row = cur.row(y);
         for x in BORDER..w - BORDER {
             let v = row[x];
-            if v.abs() > threshold && is_extremum(prev, cur, next, x, y, v) {
+            // Cheap row test first: most pixels above the threshold lose to a horizontal neighbour.
+            let (l, r) = (row[x - 1], row[x + 1]);
+            let row_peak = if v > 0.0 { v >= l && v >= r } else { v <= l && v <= r };
+            if v.abs() > threshold && row_peak && is_extremum(prev, cur, next, x, y, v) {
                 if let Some(e) = refine(octave, params, x, y, layer) {
                     found(e);
                 }

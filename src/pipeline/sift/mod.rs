@@ -106,6 +106,8 @@ pub struct SiftExtractor {
     candidates: Vec<Candidate>,
     jobs: Vec<(usize, usize, usize)>,
     select: SelectScratch,
+    order: Vec<usize>,
+    scan_descriptors: Vec<f32>,
 }
 
 impl SiftExtractor {
@@ -133,6 +135,8 @@ impl SiftExtractor {
             candidates: Vec::new(),
             jobs: Vec::new(),
             select: SelectScratch::default(),
+            order: Vec::new(),
+            scan_descriptors: Vec::new(),
         })
     }
 
@@ -158,7 +162,7 @@ impl SiftExtractor {
             .par_iter()
             .fold(Vec::new, |mut acc: Vec<Candidate>, &(o, layer, y)| {
                 let octave = &pyramid.octaves[o];
-                let scale = pyramid.frame_scale(o);
+                let (scale, offset) = (pyramid.frame_scale(o), pyramid.frame_offset());
                 let mut angles = [0f32; orientation::MAX_PEAKS];
                 let rows = y..y + DETECT_ROWS_PER_TASK;
                 detect::scan_rows(octave, params, layer, rows, |e| {
@@ -174,8 +178,8 @@ impl SiftExtractor {
                         octave: o,
                         extremum: e,
                         angle,
-                        frame_x: e.x * scale,
-                        frame_y: e.y * scale,
+                        frame_x: e.x * scale + offset,
+                        frame_y: e.y * scale + offset,
                     }));
                 });
                 acc
@@ -216,13 +220,25 @@ impl FeatureExtractor for SiftExtractor {
             self.options.spread_cell_px,
             &mut self.select,
         );
-        let mut descriptors = vec![0f32; self.candidates.len() * DESCRIPTOR_DIM];
+        // Descriptors are computed in scan order (octave, layer, row) so that neighbouring
+        // windows share cached rows of the gradient maps, then scattered to the output order.
+        let n = self.candidates.len();
+        let candidates = &self.candidates;
+        self.order.clear();
+        self.order.extend(0..n);
+        self.order.sort_unstable_by_key(|&i| {
+            let e = &candidates[i].extremum;
+            (candidates[i].octave, e.layer, e.row, e.col)
+        });
+        self.scan_descriptors.clear();
+        self.scan_descriptors.resize(n * DESCRIPTOR_DIM, 0.0);
         let (pyramid, root_sift) = (&self.pyramid, self.options.root_sift);
-        descriptors
+        self.scan_descriptors
             .par_chunks_mut(DESCRIPTOR_DIM)
-            .zip(self.candidates.par_iter())
+            .zip(self.order.par_iter())
             .with_min_len(16)
-            .for_each(|(out, c)| {
+            .for_each(|(out, &i)| {
+                let c = &candidates[i];
                 let octave = &pyramid.octaves[c.octave];
                 let e = &c.extremum;
                 descriptor::describe(
@@ -236,6 +252,10 @@ impl FeatureExtractor for SiftExtractor {
                     out,
                 );
             });
+        let mut descriptors = vec![0f32; n * DESCRIPTOR_DIM];
+        for (scanned, &i) in self.scan_descriptors.chunks_exact(DESCRIPTOR_DIM).zip(&self.order) {
+            descriptors[i * DESCRIPTOR_DIM..(i + 1) * DESCRIPTOR_DIM].copy_from_slice(scanned);
+        }
         let keypoints = self
             .candidates
             .iter()

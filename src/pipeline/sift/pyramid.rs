@@ -5,9 +5,9 @@
 //!
 //! Conventions follow OpenCV's `sift.dispatch.cpp` so that numbers are comparable: intensities in
 //! [0, 255], kernels of radius `round(4σ)`, reflect-101 borders, octave `o+1` starts from layer
-//! `layers` of octave `o` sampled at every second pixel. One deliberate difference: the doubled
-//! first octave keeps the original pixels on the even grid (`up[2x] = img[x]`), so a pixel `x` of
-//! octave `o` sits at `x · 2^o / 2` in the frame exactly (OpenCV's bilinear resize is off by ¼ px).
+//! `layers` of octave `o` sampled at every second pixel, the doubled first octave is OpenCV's
+//! bilinear resize. One deliberate difference: keypoint positions are mapped back to the frame
+//! exactly (`x'/2 - 1/4` for the doubled grid); OpenCV halves them and is off by a quarter pixel.
 
 use rayon::prelude::*;
 
@@ -124,6 +124,26 @@ pub fn base_kernel(sigma: f32, upsample: bool) -> Kernel {
     Kernel::new((sigma * sigma - present * present).max(0.01).sqrt())
 }
 
+/// Runs `f` compiled for AVX2 when the CPU has it. The blur, DoG and gradient loops are plain
+/// slice arithmetic that LLVM vectorises 8-wide under AVX2 instead of SSE2's 4-wide; results are
+/// bit-identical either way (Rust never contracts `a * b + c` into an FMA).
+#[inline(always)]
+fn simd<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2")]
+        unsafe fn avx2<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: `avx2` only enables AVX2 code generation, and the CPU reports AVX2 support
+            // on the line above; `f` itself is safe code.
+            return unsafe { avx2(f) };
+        }
+    }
+    f()
+}
+
 /// Reflect-101 index (`-1 → 1`, `n → n - 2`), folded until it lands inside `[0, n)`.
 #[inline]
 fn reflect(i: isize, n: usize) -> usize {
@@ -139,6 +159,7 @@ fn reflect(i: isize, n: usize) -> usize {
 }
 
 /// Horizontal pass of one row; the interior is one axpy per tap, which the compiler vectorises.
+#[inline(always)]
 fn convolve_row(input: &[f32], out: &mut [f32], kernel: &Kernel) {
     let k = &kernel.0;
     let (w, r) = (input.len(), kernel.radius());
@@ -183,29 +204,36 @@ pub fn blur(src: &Plane, dst: &mut Plane, tmp: &mut Plane, kernel: &Kernel) {
         .par_chunks_mut(w)
         .zip(src.pixels().par_chunks(w))
         .with_min_len(ROWS_PER_TASK)
-        .for_each(|(out, input)| convolve_row(input, out, kernel));
+        .for_each(|(out, input)| simd(|| convolve_row(input, out, kernel)));
     let k = &kernel.0;
     let tmp = &*tmp;
     dst.pixels_mut()
         .par_chunks_mut(w)
         .enumerate()
         .with_min_len(ROWS_PER_TASK)
-        .for_each(|(y, out)| {
-            for (o, &v) in out.iter_mut().zip(tmp.row(y)) {
-                *o = k[0] * v;
-            }
-            for (t, &kt) in k.iter().enumerate().skip(1) {
-                let (yi, t) = (y as isize, t as isize);
-                let (above, below) = (tmp.row(reflect(yi - t, h)), tmp.row(reflect(yi + t, h)));
-                for ((o, &a), &b) in out.iter_mut().zip(above).zip(below) {
-                    *o += kt * (a + b);
-                }
-            }
-        });
+        .for_each(|(y, out)| simd(|| vertical_row(tmp, y, out, k)));
 }
 
-/// 8-bit frame → f32 plane, doubled when `upsample`: even pixels are the originals, odd ones the
-/// mean of their neighbours (bilinear on the even grid; the last row/column repeats its neighbour).
+/// Vertical pass of output row `y`: one axpy of whole rows per tap pair.
+#[inline(always)]
+fn vertical_row(tmp: &Plane, y: usize, out: &mut [f32], k: &[f32]) {
+    for (o, &v) in out.iter_mut().zip(tmp.row(y)) {
+        *o = k[0] * v;
+    }
+    for (t, &kt) in k.iter().enumerate().skip(1) {
+        let (yi, t) = (y as isize, t as isize);
+        let h = tmp.height;
+        let (above, below) = (tmp.row(reflect(yi - t, h)), tmp.row(reflect(yi + t, h)));
+        for ((o, &a), &b) in out.iter_mut().zip(above).zip(below) {
+            *o += kt * (a + b);
+        }
+    }
+}
+
+/// 8-bit frame → f32 plane, doubled when `upsample` with OpenCV's bilinear resize (pixel centres
+/// aligned: `up(x') = img(x'/2 - 1/4)`, weights ¾/¼, borders replicated). Every output pixel gets
+/// the same smoothing; keeping the originals on the even grid instead (`up(2x) = img(x)`) blurs
+/// odd and even pixels differently and measured worse repeatability.
 pub fn load_base(image: &image::GrayImage, upsample: bool, out: &mut Plane) {
     let (w, h) = (image.width() as usize, image.height() as usize);
     let src = image.as_raw();
@@ -218,23 +246,24 @@ pub fn load_base(image: &image::GrayImage, upsample: bool, out: &mut Plane) {
     }
     let (w2, h2) = (2 * w, 2 * h);
     out.resize(w2, h2);
-    let px = |x: usize, y: usize| src[y.min(h - 1) * w + x.min(w - 1)] as f32;
-    out.pixels_mut()
-        .par_chunks_mut(w2)
-        .enumerate()
-        .for_each(|(y2, row)| {
-            let (y, odd_row) = (y2 / 2, y2 % 2 == 1);
-            for (x2, o) in row.iter_mut().enumerate() {
-                let (x, odd_col) = (x2 / 2, x2 % 2 == 1);
-                let here = px(x, y);
-                *o = match (odd_col, odd_row) {
-                    (false, false) => here,
-                    (true, false) => 0.5 * (here + px(x + 1, y)),
-                    (false, true) => 0.5 * (here + px(x, y + 1)),
-                    (true, true) => 0.25 * (here + px(x + 1, y) + px(x, y + 1) + px(x + 1, y + 1)),
-                };
-            }
-        });
+    // The two source samples and their weights of output index `i2` along a side of length `n`.
+    let taps = |i2: usize, n: usize| -> (usize, usize, f32, f32) {
+        let i = i2 / 2;
+        if i2 % 2 == 0 {
+            (i.saturating_sub(1), i, 0.25, 0.75)
+        } else {
+            (i, (i + 1).min(n - 1), 0.75, 0.25)
+        }
+    };
+    out.pixels_mut().par_chunks_mut(w2).enumerate().for_each(|(y2, row)| {
+        let (ya, yb, wa, wb) = taps(y2, h);
+        let (ra, rb) = (&src[ya * w..(ya + 1) * w], &src[yb * w..(yb + 1) * w]);
+        let column = |x: usize| wa * ra[x] as f32 + wb * rb[x] as f32;
+        for (x2, o) in row.iter_mut().enumerate() {
+            let (xa, xb, ua, ub) = taps(x2, w);
+            *o = ua * column(xa) + ub * column(xb);
+        }
+    });
 }
 
 /// Every second pixel (OpenCV's `INTER_NEAREST` halving): `out(x, y) = src(2x, 2y)`.
@@ -254,7 +283,7 @@ fn downsample(src: &Plane, out: &mut Plane) {
 
 /// `atan2(y, x)` in turns `[0, 1)`, OpenCV's `fastAtan2` polynomial (max error ≈ 0.01°), written
 /// branch-free so the gradient loop vectorises.
-#[inline]
+#[inline(always)]
 pub fn atan2_turns(y: f32, x: f32) -> f32 {
     const P1: f32 = 0.999_787_84 / std::f32::consts::TAU;
     const P3: f32 = -0.325_808_4 / std::f32::consts::TAU;
@@ -287,29 +316,34 @@ fn gradients(g: &Plane, magnitude: &mut Plane, orientation: &mut Plane) {
         .zip(orientation.pixels_mut().par_chunks_mut(w))
         .enumerate()
         .with_min_len(ROWS_PER_TASK)
-        .for_each(|(y, (mag, ori))| {
-            if y == 0 || y + 1 >= h {
-                mag.fill(0.0);
-                ori.fill(0.0);
-                return;
-            }
-            let (above, here, below) = (g.row(y - 1), g.row(y), g.row(y + 1));
-            let n = w - 2;
-            let iter = mag[1..1 + n]
-                .iter_mut()
-                .zip(&mut ori[1..1 + n])
-                .zip(here[2..].iter().zip(&here[..n]))
-                .zip(above[1..1 + n].iter().zip(&below[1..1 + n]));
-            for (((m, o), (&right, &left)), (&up, &down)) in iter {
-                let (dx, dy) = (right - left, up - down);
-                *m = (dx * dx + dy * dy).sqrt();
-                *o = atan2_turns(dy, dx);
-            }
-            for edge in [0, w - 1] {
-                mag[edge] = 0.0;
-                ori[edge] = 0.0;
-            }
-        });
+        .for_each(|(y, (mag, ori))| simd(|| gradient_row(g, y, mag, ori)));
+}
+
+/// Gradients of row `y`; border rows and columns get zeros.
+#[inline(always)]
+fn gradient_row(g: &Plane, y: usize, mag: &mut [f32], ori: &mut [f32]) {
+    let (w, h) = (g.width, g.height);
+    if y == 0 || y + 1 >= h {
+        mag.fill(0.0);
+        ori.fill(0.0);
+        return;
+    }
+    let (above, here, below) = (g.row(y - 1), g.row(y), g.row(y + 1));
+    let n = w - 2;
+    let iter = mag[1..1 + n]
+        .iter_mut()
+        .zip(&mut ori[1..1 + n])
+        .zip(here[2..].iter().zip(&here[..n]))
+        .zip(above[1..1 + n].iter().zip(&below[1..1 + n]));
+    for (((m, o), (&right, &left)), (&up, &down)) in iter {
+        let (dx, dy) = (right - left, up - down);
+        *m = (dx * dx + dy * dy).sqrt();
+        *o = atan2_turns(dy, dx);
+    }
+    for edge in [0, w - 1] {
+        mag[edge] = 0.0;
+        ori[edge] = 0.0;
+    }
 }
 
 /// The whole scale space of one frame. Owns every buffer; [`Pyramid::build`] refills them.
@@ -354,13 +388,23 @@ impl Pyramid {
         count
     }
 
-    /// Pixel coordinate of octave `o` → frame pixel coordinate.
+    /// Pixel coordinate `x` of octave `o` sits at `x · frame_scale(o) + frame_offset()` in the
+    /// frame; `frame_scale` alone converts lengths.
     pub fn frame_scale(&self, octave: usize) -> f32 {
         let s = (1u32 << octave) as f32;
         if self.upsample {
             0.5 * s
         } else {
             s
+        }
+    }
+
+    /// Offset of the doubled grid: pixel `x'` of the doubled frame is frame pixel `x'/2 - 1/4`.
+    pub fn frame_offset(&self) -> f32 {
+        if self.upsample {
+            -0.25
+        } else {
+            0.0
         }
     }
 
@@ -403,9 +447,12 @@ impl Pyramid {
             dog.par_iter_mut().enumerate().for_each(|(i, d)| {
                 let (a, b) = (&gauss[i], &gauss[i + 1]);
                 d.resize(a.width, a.height);
-                for ((o, &lo), &hi) in d.pixels_mut().iter_mut().zip(a.pixels()).zip(b.pixels()) {
-                    *o = hi - lo;
-                }
+                simd(|| {
+                    let pairs = a.pixels().iter().zip(b.pixels());
+                    for (o, (&lo, &hi)) in d.pixels_mut().iter_mut().zip(pairs) {
+                        *o = hi - lo;
+                    }
+                });
             });
             for (i, (m, a)) in magnitude.iter_mut().zip(orientation.iter_mut()).enumerate() {
                 gradients(&gauss[i + 1], m, a);
@@ -500,19 +547,18 @@ mod tests {
     }
 
     #[test]
-    fn upsampled_base_keeps_originals_on_the_even_grid() {
-        let img = image::GrayImage::from_fn(5, 4, |x, y| image::Luma([(x * 40 + y * 7) as u8]));
+    fn upsampled_base_is_bilinear_with_aligned_pixel_centres() {
+        // A ramp stays a ramp: up(x') = img(x'/2 - 1/4) away from the replicated border.
+        let img = image::GrayImage::from_fn(6, 4, |x, y| image::Luma([(x * 40 + y * 8) as u8]));
         let mut out = Plane::default();
         load_base(&img, true, &mut out);
-        assert_eq!((out.width, out.height), (10, 8));
-        for y in 0..4 {
-            for x in 0..5 {
-                assert_eq!(
-                    out.at(2 * x, 2 * y),
-                    img.get_pixel(x as u32, y as u32)[0] as f32
-                );
+        assert_eq!((out.width, out.height), (12, 8));
+        for y2 in 1..7 {
+            for x2 in 1..11 {
+                let (x, y) = (x2 as f32 / 2.0 - 0.25, y2 as f32 / 2.0 - 0.25);
+                assert!((out.at(x2, y2) - (40.0 * x + 8.0 * y)).abs() < 1e-4, "({x2},{y2})");
             }
         }
-        assert_eq!(out.at(1, 0), 20.0);
+        assert_eq!(out.at(0, 0), 0.0, "replicated border");
     }
 }
