@@ -191,7 +191,7 @@ fn spread_reaches_cells_the_strongest_first_budget_leaves_empty() {
         Luma([if x < 128 {
             v
         } else {
-            128.0 + (v - 128.0) * 0.25
+            128.0 + (v - 128.0) * 0.4
         } as u8])
     });
     let right = |cell: u32| {
