@@ -19,9 +19,17 @@ fn frame() -> GrayImage {
         .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"));
     let path = root.join("kitti_odom_06_f000-050/images/000000.png");
     match image::open(&path) {
-        Ok(img) => imageops::resize(&img.into_luma8(), WIDTH, HEIGHT, imageops::FilterType::Triangle),
+        Ok(img) => imageops::resize(
+            &img.into_luma8(),
+            WIDTH,
+            HEIGHT,
+            imageops::FilterType::Triangle,
+        ),
         Err(_) => {
-            eprintln!("{} not found: benchmarking seeded blurred noise", path.display());
+            eprintln!(
+                "{} not found: benchmarking seeded blurred noise",
+                path.display()
+            );
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
             let noise = GrayImage::from_fn(WIDTH, HEIGHT, |_, _| Luma([rng.gen::<u8>()]));
             imageops::blur(&noise, 2.0)
@@ -34,9 +42,14 @@ fn extract(c: &mut Criterion) {
     let mut group = c.benchmark_group("sift_1241x376");
     group.sample_size(20);
     for (name, upsample) in [("default", true), ("no_upsample", false)] {
-        let mut sift = SiftExtractor::new(SiftOptions { upsample, ..Default::default() })
-            .expect("default options are valid");
-        group.bench_function(name, |b| b.iter(|| sift.extract(&img).expect("frame is large enough")));
+        let mut sift = SiftExtractor::new(SiftOptions {
+            upsample,
+            ..Default::default()
+        })
+        .expect("default options are valid");
+        group.bench_function(name, |b| {
+            b.iter(|| sift.extract(&img).expect("frame is large enough"))
+        });
     }
     group.finish();
 }

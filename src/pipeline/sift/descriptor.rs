@@ -21,18 +21,28 @@ const MAX_RADIUS: usize = 127;
 /// Histogram with one guard cell on each spatial side and two wrap bins in orientation.
 const HIST_LEN: usize = (WIDTH + 2) * (WIDTH + 2) * (BINS + 2);
 
-/// Writes the descriptor of the keypoint at sub-pixel (x, y) (octave pixels), blur `sigma`,
-/// orientation `angle` (turns, y up) into `out` (`DIM` floats).
+/// Where a descriptor is taken, in octave pixels.
+#[derive(Debug, Clone, Copy)]
+pub struct Patch {
+    /// Sub-pixel centre.
+    pub x: f32,
+    pub y: f32,
+    /// Keypoint blur; a cell is `3·sigma` wide.
+    pub sigma: f32,
+    /// Orientation in turns, y up.
+    pub angle: f32,
+}
+
+/// Writes the descriptor of `patch`, read from the gradient maps of its layer, into `out`
+/// (`DIM` floats).
 pub fn describe(
     magnitude: &Plane,
     orientation: &Plane,
-    x: f32,
-    y: f32,
-    sigma: f32,
-    angle: f32,
+    patch: Patch,
     root_sift: bool,
     out: &mut [f32],
 ) {
+    let Patch { x, y, sigma, angle } = patch;
     let d = WIDTH as f32;
     let cell = CELL_SIGMAS * sigma;
     let (w, h) = (magnitude.width, magnitude.height);
@@ -70,7 +80,11 @@ pub fn describe(
     let slab = |a: f32, b: f32| -> (f32, f32) {
         // Solutions of |a·dj + b| < limit.
         if a.abs() < 1e-12 {
-            return if b.abs() < limit { (f32::NEG_INFINITY, f32::INFINITY) } else { (1.0, -1.0) };
+            return if b.abs() < limit {
+                (f32::NEG_INFINITY, f32::INFINITY)
+            } else {
+                (1.0, -1.0)
+            };
         }
         let (p, q) = ((-limit - b) / a, (limit - b) / a);
         (p.min(q), p.max(q))
@@ -95,7 +109,8 @@ pub fn describe(
             let r_rot = dj * sin_t + di * cos_t;
             let rbin = r_rot + half;
             let cbin = c_rot + half;
-            if !(rbin > -1.0 && rbin < d && cbin > -1.0 && cbin < d) {
+            let inside = rbin > -1.0 && rbin < d && cbin > -1.0 && cbin < d;
+            if !inside {
                 continue;
             }
             let m = mags[c as usize] * weight_row * wx[(j + radius) as usize];

@@ -56,13 +56,26 @@ pub struct Extremum {
 fn is_extremum(prev: &Plane, cur: &Plane, next: &Plane, x: usize, y: usize, v: f32) -> bool {
     let w = cur.width;
     let i = y * w + x;
-    let offsets = [i - 1, i + 1, i - w - 1, i - w, i - w + 1, i + w - 1, i + w, i + w + 1];
+    let offsets = [
+        i - 1,
+        i + 1,
+        i - w - 1,
+        i - w,
+        i - w + 1,
+        i + w - 1,
+        i + w,
+        i + w + 1,
+    ];
     if v > 0.0 {
         offsets.iter().all(|&o| v >= cur.data[o])
-            && [prev, next].iter().all(|p| v >= p.data[i] && offsets.iter().all(|&o| v >= p.data[o]))
+            && [prev, next]
+                .iter()
+                .all(|p| v >= p.data[i] && offsets.iter().all(|&o| v >= p.data[o]))
     } else {
         offsets.iter().all(|&o| v <= cur.data[o])
-            && [prev, next].iter().all(|p| v <= p.data[i] && offsets.iter().all(|&o| v <= p.data[o]))
+            && [prev, next]
+                .iter()
+                .all(|p| v <= p.data[i] && offsets.iter().all(|&o| v <= p.data[o]))
     }
 }
 
@@ -206,7 +219,11 @@ pub fn scan_rows(
             let v = row[x];
             // Cheap row test first: most pixels above the threshold lose to a horizontal neighbour.
             let (l, r) = (row[x - 1], row[x + 1]);
-            let row_peak = if v > 0.0 { v >= l && v >= r } else { v <= l && v <= r };
+            let row_peak = if v > 0.0 {
+                v >= l && v >= r
+            } else {
+                v <= l && v <= r
+            };
             if v.abs() > threshold && row_peak && is_extremum(prev, cur, next, x, y, v) {
                 if let Some(e) = refine(octave, params, x, y, layer) {
                     found(e);

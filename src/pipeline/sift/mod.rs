@@ -116,10 +116,12 @@ impl SiftExtractor {
         if options.layers == 0 {
             return Err(bad("layers must be at least 1"));
         }
-        if !(options.sigma > 0.5 && options.sigma.is_finite()) {
+        let sigma_ok = options.sigma > 0.5 && options.sigma.is_finite();
+        if !sigma_ok {
             return Err(bad("sigma must exceed the assumed input blur of 0.5"));
         }
-        if !(options.contrast_threshold >= 0.0 && options.edge_threshold >= 1.0) {
+        let thresholds_ok = options.contrast_threshold >= 0.0 && options.edge_threshold >= 1.0;
+        if !thresholds_ok {
             return Err(bad("contrast threshold must be ≥ 0 and edge threshold ≥ 1"));
         }
         let params = DetectParams {
@@ -244,16 +246,22 @@ impl FeatureExtractor for SiftExtractor {
                 descriptor::describe(
                     &octave.magnitude[e.layer - 1],
                     &octave.orientation[e.layer - 1],
-                    e.x,
-                    e.y,
-                    e.sigma,
-                    c.angle,
+                    descriptor::Patch {
+                        x: e.x,
+                        y: e.y,
+                        sigma: e.sigma,
+                        angle: c.angle,
+                    },
                     root_sift,
                     out,
                 );
             });
         let mut descriptors = vec![0f32; n * DESCRIPTOR_DIM];
-        for (scanned, &i) in self.scan_descriptors.chunks_exact(DESCRIPTOR_DIM).zip(&self.order) {
+        for (scanned, &i) in self
+            .scan_descriptors
+            .chunks_exact(DESCRIPTOR_DIM)
+            .zip(&self.order)
+        {
             descriptors[i * DESCRIPTOR_DIM..(i + 1) * DESCRIPTOR_DIM].copy_from_slice(scanned);
         }
         let keypoints = self

@@ -255,15 +255,18 @@ pub fn load_base(image: &image::GrayImage, upsample: bool, out: &mut Plane) {
             (i, (i + 1).min(n - 1), 0.75, 0.25)
         }
     };
-    out.pixels_mut().par_chunks_mut(w2).enumerate().for_each(|(y2, row)| {
-        let (ya, yb, wa, wb) = taps(y2, h);
-        let (ra, rb) = (&src[ya * w..(ya + 1) * w], &src[yb * w..(yb + 1) * w]);
-        let column = |x: usize| wa * ra[x] as f32 + wb * rb[x] as f32;
-        for (x2, o) in row.iter_mut().enumerate() {
-            let (xa, xb, ua, ub) = taps(x2, w);
-            *o = ua * column(xa) + ub * column(xb);
-        }
-    });
+    out.pixels_mut()
+        .par_chunks_mut(w2)
+        .enumerate()
+        .for_each(|(y2, row)| {
+            let (ya, yb, wa, wb) = taps(y2, h);
+            let (ra, rb) = (&src[ya * w..(ya + 1) * w], &src[yb * w..(yb + 1) * w]);
+            let column = |x: usize| wa * ra[x] as f32 + wb * rb[x] as f32;
+            for (x2, o) in row.iter_mut().enumerate() {
+                let (xa, xb, ua, ub) = taps(x2, w);
+                *o = ua * column(xa) + ub * column(xb);
+            }
+        });
 }
 
 /// Every second pixel (OpenCV's `INTER_NEAREST` halving): `out(x, y) = src(2x, 2y)`.
@@ -556,7 +559,10 @@ mod tests {
         for y2 in 1..7 {
             for x2 in 1..11 {
                 let (x, y) = (x2 as f32 / 2.0 - 0.25, y2 as f32 / 2.0 - 0.25);
-                assert!((out.at(x2, y2) - (40.0 * x + 8.0 * y)).abs() < 1e-4, "({x2},{y2})");
+                assert!(
+                    (out.at(x2, y2) - (40.0 * x + 8.0 * y)).abs() < 1e-4,
+                    "({x2},{y2})"
+                );
             }
         }
         assert_eq!(out.at(0, 0), 0.0, "replicated border");
