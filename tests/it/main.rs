@@ -1,0 +1,5 @@
+//! Integration tests, one binary, grouped by area (one `mod` per area).
+
+mod cli;
+mod store;
+mod synth;
