@@ -43,6 +43,8 @@ pub const SQLITE_BUSY_TIMEOUT: Duration = Duration::from_secs(5);
 pub const ACQUIRE_TIMEOUT: Duration = Duration::from_secs(10);
 /// Expired leases the reaper handles per call; the rest wait for the next call.
 pub const REAP_BATCH: i64 = 100;
+/// `list_jobs` page size unless the caller asks for another.
+pub const DEFAULT_PAGE: u32 = 50;
 /// Upper bound of `list_jobs` page sizes.
 pub const MAX_PAGE: u32 = 500;
 
@@ -247,7 +249,7 @@ pub struct ReapOutcome {
 }
 
 /// Filter and cursor of `list_jobs`, newest first.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct JobFilter {
     pub status: Option<JobStatus>,
     pub vehicle_id: Option<String>,
@@ -255,6 +257,17 @@ pub struct JobFilter {
     pub before: Option<JobId>,
     /// Page size, clamped to `1..=MAX_PAGE`.
     pub limit: u32,
+}
+
+impl Default for JobFilter {
+    fn default() -> Self {
+        Self {
+            status: None,
+            vehicle_id: None,
+            before: None,
+            limit: DEFAULT_PAGE,
+        }
+    }
 }
 
 /// Counts for `/metrics` and `/readyz`.

@@ -117,27 +117,13 @@ impl PostgresBackend {
         Ok(())
     }
 
-    fn db(op: &'static str) -> impl FnOnce(sqlx::Error) -> StoreError {
-        move |source| StoreError::Database {
-            op,
-            retryable: is_retryable(&source),
-            source,
-        }
-    }
-}
-
-/// SQLSTATE classes and codes worth another try: serialization failure, deadlock, connection
-/// exceptions, admin/crash shutdown, too many connections, lock not available.
-fn is_retryable(error: &sqlx::Error) -> bool {
-    match error {
-        sqlx::Error::Database(e) => e.code().is_some_and(|code| {
-            matches!(
-                &*code,
-                "40001" | "40P01" | "57P01" | "57P02" | "57P03" | "53300" | "55P03"
-            ) || code.starts_with("08")
-        }),
-        sqlx::Error::Io(_) | sqlx::Error::PoolTimedOut | sqlx::Error::WorkerCrashed => true,
-        _ => false,
+    /// SQLSTATEs worth another try: serialization failure, deadlock, connection exceptions,
+    /// admin/crash shutdown, too many connections, lock not available.
+    fn retryable_code(code: &str) -> bool {
+        matches!(
+            code,
+            "40001" | "40P01" | "57P01" | "57P02" | "57P03" | "53300" | "55P03"
+        ) || code.starts_with("08")
     }
 }
 

@@ -5,7 +5,7 @@
 //!
 //! Each backend supplies: `pool`, `begin_write()` (a transaction that already holds the write
 //! lock on SQLite, a plain one on Postgres), `CLAIM_SQL`, `notify_enqueued(&self, tx)` and
-//! `db(op)` (wraps a driver error with the operation name and its retryability).
+//! `retryable_code(code)` (which of its error codes are worth another try).
 
 use sqlx::types::Json;
 use uuid::Uuid;
@@ -221,6 +221,16 @@ pub(super) const REQUEUE_IF_HELD: &str = "UPDATE tasks SET state = 'queued', \
      attempts = attempts - 1, locked_by = NULL, lease_expires_at = NULL, run_after = $4 \
      WHERE id = $1 AND locked_by = $2 AND attempts = $3 AND state = 'leased' RETURNING max_attempts";
 
+/// Whether a driver error is worth another try: lost connections, an exhausted pool, and the
+/// database error codes the backend names in `code_is_retryable`.
+pub(super) fn is_retryable(error: &sqlx::Error, code_is_retryable: fn(&str) -> bool) -> bool {
+    match error {
+        sqlx::Error::Database(e) => e.code().is_some_and(|code| code_is_retryable(&code)),
+        sqlx::Error::Io(_) | sqlx::Error::PoolTimedOut | sqlx::Error::WorkerCrashed => true,
+        _ => false,
+    }
+}
+
 /// The job error recorded when a task fails for good.
 pub(super) fn job_error(kind: TaskKind, attempt: u32, error: &str) -> String {
     format!("{kind} task failed on attempt {attempt}: {error}")
@@ -250,6 +260,15 @@ macro_rules! shared_sql {
         type Tx = sqlx::Transaction<'static, $db>;
 
         impl $backend {
+            /// Wraps a driver error with the operation that failed and its retryability.
+            fn db(op: &'static str) -> impl FnOnce(sqlx::Error) -> StoreError {
+                move |source| StoreError::Database {
+                    op,
+                    retryable: $crate::store::shared::is_retryable(&source, Self::retryable_code),
+                    source,
+                }
+            }
+
             pub(in $crate::store) async fn ping(&self) -> Result<()> {
                 sqlx::query("SELECT 1").execute(&self.pool).await.map_err(Self::db("ping"))?;
                 Ok(())

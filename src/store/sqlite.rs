@@ -69,23 +69,10 @@ impl SqliteBackend {
         Ok(())
     }
 
-    fn db(op: &'static str) -> impl FnOnce(sqlx::Error) -> StoreError {
-        move |source| StoreError::Database {
-            op,
-            retryable: is_retryable(&source),
-            source,
-        }
-    }
-}
-
-fn is_retryable(error: &sqlx::Error) -> bool {
-    match error {
-        sqlx::Error::Database(e) => e
-            .code()
-            .and_then(|code| code.parse::<i64>().ok())
-            .is_some_and(|code| matches!(code & 0xff, SQLITE_BUSY | SQLITE_LOCKED)),
-        sqlx::Error::Io(_) | sqlx::Error::PoolTimedOut | sqlx::Error::WorkerCrashed => true,
-        _ => false,
+    /// Busy and locked (the primary code of an extended result code).
+    fn retryable_code(code: &str) -> bool {
+        code.parse::<i64>()
+            .is_ok_and(|code| matches!(code & 0xff, SQLITE_BUSY | SQLITE_LOCKED))
     }
 }
 
