@@ -529,6 +529,32 @@ pub fn redact_url(url: &str) -> String {
 mod tests {
     use super::*;
 
+    /// The two schemas must stay the same up to column types; this fails when one migration
+    /// changes without the other.
+    #[test]
+    fn sqlite_and_postgres_migrations_match_up_to_types() {
+        fn normalized(sql: &str) -> Vec<String> {
+            sql.lines()
+                .filter(|line| !line.trim_start().starts_with("--"))
+                .map(|line| {
+                    line.replace("UUID", "BLOB")
+                        .replace("BIGINT", "INTEGER")
+                        .replace("JSONB", "TEXT")
+                })
+                .collect()
+        }
+        let sqlite = include_str!("../../migrations/sqlite/0001_queue.sql");
+        let postgres = include_str!("../../migrations/postgres/0001_queue.sql");
+        assert_eq!(normalized(sqlite), normalized(postgres));
+        let count = |dir: &str| std::fs::read_dir(dir).map(|d| d.count()).unwrap_or(0);
+        let root = env!("CARGO_MANIFEST_DIR");
+        assert_eq!(
+            count(&format!("{root}/migrations/sqlite")),
+            count(&format!("{root}/migrations/postgres")),
+            "each migration exists for both backends"
+        );
+    }
+
     #[test]
     fn redact_url_hides_only_the_password() {
         assert_eq!(

@@ -142,6 +142,8 @@ both!(
     workers_crashing_mid_task_still_finish_the_job_with_each_pair_once,
     postgres_notify_wakes_a_waiting_worker,
     orphan_sweep_removes_only_unreferenced_old_blobs,
+    local_enqueue_wakes_a_waiter_in_the_same_process,
+    heartbeat_helper_reports_a_lost_lease,
 );
 
 #[tokio::test]
@@ -1047,5 +1049,48 @@ async fn orphan_sweep_removes_only_unreferenced_old_blobs(ctx: Ctx) {
             .read_sync(&BlobKey::clip_file(clip.id, "video"))
             .unwrap(),
         b"video bytes"
+    );
+}
+
+async fn local_enqueue_wakes_a_waiter_in_the_same_process(ctx: Ctx) {
+    let queue = ctx.queue("waiter");
+    let started = std::time::Instant::now();
+    let wait = tokio::spawn(async move {
+        while started.elapsed() < Duration::from_secs(20) {
+            if let Some(claimed) = queue.claim_or_wait(Duration::from_secs(20)).await.unwrap() {
+                return Some((claimed, started.elapsed()));
+            }
+        }
+        None
+    });
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    create_job(&ctx, 3).await; // the same store handle: a clone shares the wake-up
+    let (_, waited) = wait.await.unwrap().expect("the waiter claims the new task");
+    assert!(
+        waited < Duration::from_secs(10),
+        "woken by the enqueue: {waited:?}"
+    );
+}
+
+async fn heartbeat_helper_reports_a_lost_lease(ctx: Ctx) {
+    let job = create_job(&ctx, 3).await;
+    // A short real-time heartbeat period; the manual clock never lets the lease expire.
+    let config = QueueConfig {
+        lease: Duration::from_millis(150),
+        ..QueueConfig::default()
+    };
+    let queue = Queue::new(ctx.store.clone(), "w1", config);
+    let claimed = claim_kind(&queue, TaskKind::Prepare).await;
+    let heartbeat = queue.start_heartbeat(&claimed.lease);
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    assert!(!heartbeat.lost(), "heartbeats of a held lease succeed");
+    queue.cancel_job(job).await.unwrap();
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while !heartbeat.lost() && std::time::Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert!(
+        heartbeat.lost(),
+        "the next heartbeat after the cancel reports the loss"
     );
 }
