@@ -43,6 +43,8 @@ pub const SQLITE_BUSY_TIMEOUT: Duration = Duration::from_secs(5);
 pub const ACQUIRE_TIMEOUT: Duration = Duration::from_secs(10);
 /// Expired leases the reaper handles per call; the rest wait for the next call.
 pub const REAP_BATCH: i64 = 100;
+/// `list_jobs` page size unless the caller asks for another.
+pub const DEFAULT_PAGE: u32 = 50;
 /// Upper bound of `list_jobs` page sizes.
 pub const MAX_PAGE: u32 = 500;
 
@@ -247,7 +249,7 @@ pub struct ReapOutcome {
 }
 
 /// Filter and cursor of `list_jobs`, newest first.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct JobFilter {
     pub status: Option<JobStatus>,
     pub vehicle_id: Option<String>,
@@ -255,6 +257,17 @@ pub struct JobFilter {
     pub before: Option<JobId>,
     /// Page size, clamped to `1..=MAX_PAGE`.
     pub limit: u32,
+}
+
+impl Default for JobFilter {
+    fn default() -> Self {
+        Self {
+            status: None,
+            vehicle_id: None,
+            before: None,
+            limit: DEFAULT_PAGE,
+        }
+    }
 }
 
 /// Counts for `/metrics` and `/readyz`.
@@ -515,6 +528,32 @@ pub fn redact_url(url: &str) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The two schemas must stay the same up to column types; this fails when one migration
+    /// changes without the other.
+    #[test]
+    fn sqlite_and_postgres_migrations_match_up_to_types() {
+        fn normalized(sql: &str) -> Vec<String> {
+            sql.lines()
+                .filter(|line| !line.trim_start().starts_with("--"))
+                .map(|line| {
+                    line.replace("UUID", "BLOB")
+                        .replace("BIGINT", "INTEGER")
+                        .replace("JSONB", "TEXT")
+                })
+                .collect()
+        }
+        let sqlite = include_str!("../../migrations/sqlite/0001_queue.sql");
+        let postgres = include_str!("../../migrations/postgres/0001_queue.sql");
+        assert_eq!(normalized(sqlite), normalized(postgres));
+        let count = |dir: &str| std::fs::read_dir(dir).map(|d| d.count()).unwrap_or(0);
+        let root = env!("CARGO_MANIFEST_DIR");
+        assert_eq!(
+            count(&format!("{root}/migrations/sqlite")),
+            count(&format!("{root}/migrations/postgres")),
+            "each migration exists for both backends"
+        );
+    }
 
     #[test]
     fn redact_url_hides_only_the_password() {
