@@ -1,5 +1,6 @@
 //! Integration tests, one binary, grouped by area (one `mod` per area).
 
 mod cli;
+mod eval;
 mod store;
 mod synth;
