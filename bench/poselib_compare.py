@@ -89,6 +89,7 @@ def main():
         subprocess.run([writer, folder, str(args.problems), str(n), str(ratio), str(seed_base)], check=True)
         problems = json.load(open(os.path.join(folder, "problems.json")))
         ours_err, ours_ms, ours_inl, pl_err, pl_ms, pl_inl = [], [], [], [], [], []
+        ours_it, pl_it = [], []
         for i, p in enumerate(problems):
             path = os.path.join(folder, p["file"])
             m = np.loadtxt(path, ndmin=2)
@@ -108,6 +109,7 @@ def main():
                 ours_err.append(pose_error_deg(R, np.array(out["t"]), R_gt, t_gt))
                 ours_ms.append(out["ms"])
                 ours_inl.append(out["inliers"])
+                ours_it.append(out["iterations"])
             else:
                 ours_err.append(np.inf)
                 print(f"dashpose failed on {path}: {res.stderr.strip()}", file=sys.stderr)
@@ -120,16 +122,19 @@ def main():
             pl_ms.append((time.perf_counter() - t0) * 1e3)
             pl_err.append(pose_error_deg(pose.R, np.asarray(pose.t), R_gt, t_gt))
             pl_inl.append(info["num_inliers"])
+            pl_it.append(info["iterations"])
 
         ours_auc, pl_auc = pose_auc(ours_err), pose_auc(pl_err)
         row = {
             "n": n, "outliers": ratio, "problems": len(problems),
             "dashpose": {"auc": ours_auc, "median_ms": float(np.median(ours_ms)) if ours_ms else None,
                          "median_err_deg": float(np.median(ours_err)), "failures": int(np.sum(np.isinf(ours_err))),
-                         "mean_inliers": float(np.mean(ours_inl)) if ours_inl else 0.0},
+                         "mean_inliers": float(np.mean(ours_inl)) if ours_inl else 0.0,
+                         "mean_iterations": float(np.mean(ours_it)) if ours_it else 0.0},
             "poselib": {"auc": pl_auc, "median_ms": float(np.median(pl_ms)),
                         "median_err_deg": float(np.median(pl_err)), "failures": 0,
-                        "mean_inliers": float(np.mean(pl_inl))},
+                        "mean_inliers": float(np.mean(pl_inl)),
+                        "mean_iterations": float(np.mean(pl_it))},
         }
         rows.append(row)
         print(json.dumps(row), file=sys.stderr)

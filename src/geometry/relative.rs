@@ -17,7 +17,9 @@ use super::{GeometryError, Intrinsics, RelativePose};
 /// LO selects candidates within this multiple of the squared threshold, then lets the truncated
 /// loss decide (PoseLib's `5 * max_epipolar_error²`).
 const LO_CANDIDATE_FACTOR_SQ: f64 = 5.0;
-/// LM iterations of one local optimisation inside the loop (PoseLib: 25).
+/// Candidate re-selection rounds of one local optimisation.
+const LO_ROUNDS: usize = 2;
+/// LM iterations of one local optimisation round inside the loop (PoseLib: 25).
 const LO_MAX_ITERATIONS: usize = 25;
 /// LM iterations of the final Cauchy polish on the inliers (PoseLib's bundle default: 100).
 const FINAL_MAX_ITERATIONS: usize = 100;
@@ -173,17 +175,21 @@ pub struct RansacReport {
 pub struct RelativePoseEstimator<'a> {
     data: &'a Correspondences,
     sample: MinimalSample,
+    /// Squared inlier threshold (px²) of the cheirality gate in `residuals_sq`.
+    threshold_sq: f64,
     lo_indices: Vec<usize>,
-    lo_threshold_px: f64,
+    lo_residuals: Vec<f64>,
 }
 
 impl<'a> RelativePoseEstimator<'a> {
+    /// `threshold_px`: the inlier threshold (Sampson distance, px).
     pub fn new(data: &'a Correspondences, sample: MinimalSample, threshold_px: f64) -> Self {
         Self {
             data,
             sample,
+            threshold_sq: threshold_px * threshold_px,
             lo_indices: Vec::with_capacity(data.len()),
-            lo_threshold_px: threshold_px,
+            lo_residuals: Vec::with_capacity(data.len()),
         }
     }
 }
@@ -238,32 +244,63 @@ impl Estimator for RelativePoseEstimator<'_> {
     fn residuals_sq(&self, model: &EssentialModel, residuals_sq: &mut [f64]) {
         self.data
             .sampson_distances_sq(&model.essential, residuals_sq);
+        // Cheirality gate (as PoseLib's scoring): a correspondence within the threshold that
+        // triangulates behind a camera is an outlier. In forward motion about half of the wrong
+        // matches near an epipolar line fall behind; counting them skews scores and LO.
+        let (ba, bb) = self.data.bearings();
+        for (i, r) in residuals_sq.iter_mut().enumerate() {
+            if *r < self.threshold_sq && !in_front(&model.pose, &ba[i], &bb[i]) {
+                *r = f64::INFINITY;
+            }
+        }
     }
 
     fn refine(&mut self, model: &mut EssentialModel, residuals_sq: &[f64], threshold_sq: f64) {
         let candidate_sq = LO_CANDIDATE_FACTOR_SQ * threshold_sq;
-        // Candidates must also lie in front of both cameras (as PoseLib's `get_inliers`): in
-        // forward motion about half of the outliers near an epipolar line triangulate behind one.
-        let (ba, bb) = self.data.bearings();
-        let pose = model.pose;
-        self.lo_indices.clear();
-        self.lo_indices.extend(
-            residuals_sq
-                .iter()
-                .enumerate()
-                .filter(|(i, r)| **r < candidate_sq && in_front(&pose, &ba[*i], &bb[*i]))
-                .map(|(i, _)| i),
-        );
         let options = RefineOptions {
-            loss: RobustLoss::Truncated {
-                threshold_sq: self.lo_threshold_px * self.lo_threshold_px,
-            },
+            loss: RobustLoss::Truncated { threshold_sq },
             max_iterations: LO_MAX_ITERATIONS,
         };
-        if refine_relative_pose(self.data, &self.lo_indices, &mut model.pose, &options) > 0 {
-            model.essential = model.pose.essential();
+        let (ba, bb) = self.data.bearings();
+        self.lo_residuals.clear();
+        self.lo_residuals.extend_from_slice(residuals_sq);
+        let mut cost = truncated_cost(&self.lo_residuals, threshold_sq);
+        // Iterated LO: re-select the candidates around the refined model while the MSAC cost
+        // drops (PoseLib does one round). In forward motion yaw and sideways translation trade
+        // off, and the first candidate set can miss true inliers.
+        for _ in 0..LO_ROUNDS {
+            // Candidates must also lie in front of both cameras (as PoseLib's `get_inliers`): in
+            // forward motion about half of the outliers near an epipolar line triangulate behind.
+            let pose = model.pose;
+            self.lo_indices.clear();
+            self.lo_indices.extend(
+                self.lo_residuals
+                    .iter()
+                    .enumerate()
+                    .filter(|(i, r)| **r < candidate_sq && in_front(&pose, &ba[*i], &bb[*i]))
+                    .map(|(i, _)| i),
+            );
+            let mut candidate = *model;
+            if refine_relative_pose(self.data, &self.lo_indices, &mut candidate.pose, &options) == 0
+            {
+                break;
+            }
+            candidate.essential = candidate.pose.essential();
+            self.data
+                .sampson_distances_sq(&candidate.essential, &mut self.lo_residuals);
+            let new_cost = truncated_cost(&self.lo_residuals, threshold_sq);
+            if !(new_cost < cost) {
+                break;
+            }
+            *model = candidate;
+            cost = new_cost;
         }
     }
+}
+
+/// MSAC cost `Σ min(d², τ²)` (NaN residuals count as τ²).
+fn truncated_cost(residuals_sq: &[f64], threshold_sq: f64) -> f64 {
+    residuals_sq.iter().map(|r| r.min(threshold_sq)).sum()
 }
 
 /// Robust relative pose `T_b_a` from pixel correspondences (`points_a[i] ↔ points_b[i]`).

@@ -275,7 +275,10 @@ where
     let mut top = TopK::new(options.top_k);
 
     let mut best: Option<(E::Model, Score)> = None;
+    // LO runs on a minimal model that beats every earlier minimal model in score or in inlier
+    // count (PoseLib's rule).
     let mut best_minimal = f64::NEG_INFINITY;
+    let mut best_minimal_inliers = 0usize;
     let mut dynamic_max = options.max_iterations;
     let mut iterations = 0;
 
@@ -293,8 +296,10 @@ where
             estimator.residuals_sq(model, &mut residuals);
             let score = consensus.score(&residuals, threshold_sq);
             top.offer(model, &sample, score, &residuals, threshold_sq);
-            if score.value > best_minimal {
-                best_minimal = score.value;
+            let more_inliers = score.num_inliers > best_minimal_inliers;
+            if score.value > best_minimal || more_inliers {
+                best_minimal = best_minimal.max(score.value);
+                best_minimal_inliers = best_minimal_inliers.max(score.num_inliers);
                 refine_index = Some(i);
             }
             if best.as_ref().is_none_or(|(_, s)| score.value > s.value) {
