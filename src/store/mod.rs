@@ -348,6 +348,15 @@ impl Store {
         dispatch!(self.migrate())
     }
 
+    /// Closes the pool after the connections in use are returned (graceful shutdown; SQLite
+    /// checkpoints its WAL on the last close).
+    pub async fn close(&self) {
+        match &*self.backend {
+            Backend::Sqlite(b) => b.pool.close().await,
+            Backend::Postgres(b) => b.pool.close().await,
+        }
+    }
+
     /// One round trip to the database (`/readyz`).
     pub async fn ping(&self) -> Result<()> {
         dispatch!(self.ping())

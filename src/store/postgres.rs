@@ -19,7 +19,7 @@ pub const CHANNEL_PREFIX: &str = "dashpose_tasks_";
 const LISTENER_RETRY: Duration = Duration::from_secs(1);
 
 pub(super) struct PostgresBackend {
-    pool: PgPool,
+    pub(super) pool: PgPool,
     channel: String,
     /// The background task forwarding notifications to the store's wake-up, started on first use.
     listener: OnceLock<tokio::task::JoinHandle<()>>,

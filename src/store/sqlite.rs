@@ -13,7 +13,7 @@ use super::shared::{shared_sql, task_columns};
 use super::{StoreError, ACQUIRE_TIMEOUT, SQLITE_BUSY_TIMEOUT};
 
 pub(super) struct SqliteBackend {
-    pool: SqlitePool,
+    pub(super) pool: SqlitePool,
 }
 
 /// SQLite result codes worth another try (primary code of the extended code).
@@ -30,13 +30,29 @@ impl SqliteBackend {
             .map_err(connect)?
             .create_if_missing(true)
             .journal_mode(SqliteJournalMode::Wal)
-            // WAL + NORMAL survives process crashes without losing committed transactions;
-            // only an OS crash or power loss may drop the last ones.
-            .synchronous(SqliteSynchronous::Normal)
+            // FULL: a commit (the 202 of an upload) survives power loss, not only a crash.
+            .synchronous(SqliteSynchronous::Full)
             .busy_timeout(SQLITE_BUSY_TIMEOUT)
             .foreign_keys(true);
-        let pool = SqlitePoolOptions::new()
-            .max_connections(max_connections.max(1))
+        let file = options.get_filename();
+        let in_memory = file.as_os_str().is_empty() || file.as_os_str() == ":memory:";
+        if let Some(dir) = file
+            .parent()
+            .filter(|d| !in_memory && !d.as_os_str().is_empty())
+        {
+            std::fs::create_dir_all(dir).map_err(|e| connect(sqlx::Error::Io(e)))?;
+        }
+        // An in-memory database lives and dies with its one connection: keep exactly one.
+        let pool = if in_memory {
+            SqlitePoolOptions::new()
+                .max_connections(1)
+                .min_connections(1)
+                .idle_timeout(None)
+                .max_lifetime(None)
+        } else {
+            SqlitePoolOptions::new().max_connections(max_connections.max(1))
+        };
+        let pool = pool
             .acquire_timeout(ACQUIRE_TIMEOUT)
             .connect_with(options)
             .await

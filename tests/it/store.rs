@@ -147,6 +147,29 @@ both!(
 );
 
 #[tokio::test]
+async fn sqlite_in_memory_and_missing_directories_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let nested = format!("sqlite://{}/not/yet/there/db.sqlite", dir.path().display());
+    for url in ["sqlite::memory:".to_owned(), nested] {
+        let store = Store::connect(&url, StoreOptions::default())
+            .await
+            .expect(&url);
+        store.migrate().await.expect("migrate");
+        let created = store
+            .create_clip_job(&new_clip(None, "car"), json!({}), 3)
+            .await
+            .unwrap();
+        // A second pooled connection would see an empty in-memory database: there is one.
+        assert!(
+            store.get_job(created.job.id).await.unwrap().is_some(),
+            "{url}"
+        );
+        store.migrate().await.expect("migrating twice is a no-op");
+        store.close().await;
+    }
+}
+
+#[tokio::test]
 async fn bad_database_urls_are_named_and_classified() {
     match Store::connect("mysql://localhost/db", StoreOptions::default()).await {
         Err(e @ StoreError::UnsupportedUrl { .. }) => assert!(!e.is_retryable()),
