@@ -317,3 +317,5 @@ mod tests {
         assert!("paused".parse::<JobStatus>().is_err());
     }
 }
+
+pub mod spec;

@@ -10,6 +10,7 @@
 //! Which stages run is a [`Mode`], the paper's ablations (Table III). A mode whose model has not
 //! landed is an error ([`PipelineError::ModeUnavailable`]), never a silent fallback.
 
+pub mod decode;
 pub mod estimate;
 pub mod features;
 pub mod image_io;
@@ -239,7 +240,10 @@ fn new_extractor(
 ) -> Result<Box<dyn FeatureExtractor>, PipelineError> {
     match kind {
         FeatureKind::Sift => {
-            let options = sift::SiftOptions { max_keypoints, ..Default::default() };
+            let options = sift::SiftOptions {
+                max_keypoints,
+                ..Default::default()
+            };
             Ok(Box::new(sift::SiftExtractor::new(options)?))
         }
         FeatureKind::Learned => Err(PipelineError::ModeUnavailable {
