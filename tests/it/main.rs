@@ -1,3 +1,4 @@
 //! Integration tests, one binary, grouped by area.
 
 mod store;
+mod api;

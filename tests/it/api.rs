@@ -1,0 +1,1354 @@
+//! End-to-end tests of the service over HTTP: `router(state)` driven with tower `oneshot`, and a
+//! real listener on port 0 with an injected shutdown, on SQLite always and on Postgres when
+//! `DASHPOSE_TEST_POSTGRES_URL` is set (one schema per test). Clips are made here: PNG frames
+//! written with the `image` crate into zip/tar archives, and MP4s made from them with `ffmpeg`
+//! (those tests skip with a message when ffmpeg is absent; `scripts/provision.sh` installs it).
+//!
+//! Most tests run the workers with a stand-in [`Compute`] ([`TableCompute`]) that reads each
+//! frame's source index from a brightness block drawn into it and answers the exact relative
+//! pose of a known trajectory. That tests the service — ingest, queue, prepare → pairs →
+//! finalize, trajectory chaining, metrics, the served shapes — with known answers, independent
+//! of the estimator's accuracy. One test runs the real `Pipeline` and asserts only that the job
+//! ends with whatever the pipeline of the day does (a recorded reason when it fails).
+
+use std::collections::BTreeSet;
+use std::io::{Read, Write};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use axum::body::Body;
+use axum::http::{Request, StatusCode};
+use image::GrayImage;
+use nalgebra::{Rotation3, Vector3};
+use serde_json::{json, Value};
+use tower::ServiceExt;
+
+use dashpose::api::{self, AppState};
+use dashpose::blobs::Blobs;
+use dashpose::geometry::{Intrinsics, RelativePose};
+use dashpose::pipeline::decode::DecodeLimits;
+use dashpose::pipeline::{
+    Features, Keypoint, Match, PairEstimate, PipelineConfig, PipelineError, StageTimings,
+};
+use dashpose::store::{Store, StoreOptions};
+use dashpose::worker::{pipeline_factory, Compute, ComputeFactory, WorkerConfig, WorkerPool};
+
+const POSTGRES_URL_VAR: &str = "DASHPOSE_TEST_POSTGRES_URL";
+/// Longest a test waits for a job to reach a final state: the stand-in computes in microseconds,
+/// so this only bounds a hang.
+const JOB_DEADLINE: Duration = Duration::from_secs(60);
+/// Fixture frame size: small, even (yuv420 video), above the pipeline's 32-pixel minimum.
+const FRAME_W: u32 = 96;
+const FRAME_H: u32 = 64;
+/// The index block: frame k's top-left BLOCK x BLOCK pixels have brightness BASE + STEP * k.
+const BLOCK: u32 = 16;
+const BASE: f64 = 20.0;
+const STEP: f64 = 20.0;
+/// Frames of the fixture clips (index block stays below 255).
+const FRAMES: u32 = 10;
+/// The stand-in fails every pair that ends on this frame, with [`BLURRED_REASON`].
+const BLURRED_FRAME: u32 = 7;
+const BLURRED_REASON: &str = "stand-in: frame 7 is blurred";
+
+// ---------------------------------------------------------------------------------------------
+// Fixtures
+
+/// Camera-to-world pose of source frame k: 1 m forward steps with a slow yaw, so consecutive
+/// relative poses have unit translation and the chained trajectory must equal this exactly.
+fn gt_w_from_k(k: u32) -> RelativePose {
+    let yaw = 0.02 * k as f64;
+    RelativePose::new(
+        Rotation3::from_euler_angles(0.0, yaw, 0.0),
+        Vector3::new(0.0, 0.0, k as f64),
+    )
+}
+
+/// Exact `T_j_i` of the fixture trajectory.
+fn gt_j_from_i(i: u32, j: u32) -> RelativePose {
+    gt_w_from_k(j).inverse().compose(&gt_w_from_k(i))
+}
+
+fn poses_txt(frames: u32) -> String {
+    (0..frames)
+        .map(|k| {
+            let v = gt_w_from_k(k).to_row_major_3x4();
+            v.iter()
+                .map(|x| format!("{x:.12e}"))
+                .collect::<Vec<_>>()
+                .join(" ")
+                + "\n"
+        })
+        .collect()
+}
+
+/// Frame k: the index block over a fixed texture (so video encoders have something to code).
+fn frame_image(k: u32) -> GrayImage {
+    GrayImage::from_fn(FRAME_W, FRAME_H, |x, y| {
+        if x < BLOCK && y < BLOCK {
+            image::Luma([(BASE + STEP * k as f64) as u8])
+        } else {
+            image::Luma([((x * 7 + y * 13) % 64 + 96) as u8])
+        }
+    })
+}
+
+fn png_bytes(k: u32) -> Vec<u8> {
+    let mut out = std::io::Cursor::new(Vec::new());
+    frame_image(k)
+        .write_to(&mut out, image::ImageFormat::Png)
+        .expect("png");
+    out.into_inner()
+}
+
+fn zip_of(entries: &[(String, Vec<u8>)]) -> Vec<u8> {
+    let mut zip = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+    for (name, data) in entries {
+        zip.start_file(name.as_str(), zip::write::SimpleFileOptions::default())
+            .expect("zip entry");
+        zip.write_all(data).expect("zip write");
+    }
+    zip.finish().expect("zip").into_inner()
+}
+
+/// Frames named out of order on purpose: the service must sort by name.
+fn frames_zip(frames: u32) -> Vec<u8> {
+    let mut entries: Vec<_> = (0..frames)
+        .map(|k| (format!("clip/{k:06}.png"), png_bytes(k)))
+        .collect();
+    entries.reverse();
+    zip_of(&entries)
+}
+
+fn frames_tar(frames: u32) -> Vec<u8> {
+    let mut tar = tar::Builder::new(Vec::new());
+    for k in 0..frames {
+        let data = png_bytes(k);
+        let mut h = tar::Header::new_gnu();
+        h.set_size(data.len() as u64);
+        h.set_mode(0o644);
+        h.set_cksum();
+        tar.append_data(&mut h, format!("{k:06}.png"), data.as_slice())
+            .expect("tar entry");
+    }
+    tar.into_inner().expect("tar")
+}
+
+fn ffmpeg_available() -> bool {
+    let ok = Command::new("ffmpeg")
+        .arg("-version")
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !ok {
+        eprintln!("skipping: ffmpeg is not installed (scripts/provision.sh installs it)");
+    }
+    ok
+}
+
+/// An H.264 MP4 of the fixture frames, near-lossless so the index blocks survive.
+fn frames_mp4(frames: u32, dir: &Path) -> Vec<u8> {
+    let src = dir.join("png");
+    std::fs::create_dir_all(&src).expect("dir");
+    for k in 0..frames {
+        std::fs::write(src.join(format!("{k:06}.png")), png_bytes(k)).expect("frame");
+    }
+    let out = dir.join("clip.mp4");
+    let status = Command::new("ffmpeg")
+        .args([
+            "-nostdin",
+            "-loglevel",
+            "error",
+            "-y",
+            "-framerate",
+            "10",
+            "-i",
+        ])
+        .arg(src.join("%06d.png"))
+        .args(["-c:v", "libx264", "-crf", "4", "-pix_fmt", "yuv420p"])
+        .arg(&out)
+        .status()
+        .expect("run ffmpeg");
+    assert!(status.success(), "ffmpeg could not encode the fixture");
+    std::fs::read(out).expect("mp4")
+}
+
+/// One multipart part: name, optional file name, bytes.
+type Part<'a> = (&'a str, Option<&'a str>, Vec<u8>);
+
+fn multipart(parts: &[Part<'_>]) -> (String, Vec<u8>) {
+    let boundary = "dashpose-test-boundary-7d1e";
+    let mut body = Vec::new();
+    for (name, file, data) in parts {
+        body.extend_from_slice(format!("--{boundary}\r\n").as_bytes());
+        match file {
+            Some(f) => body.extend_from_slice(
+                format!(
+                    "Content-Disposition: form-data; name=\"{name}\"; filename=\"{f}\"\r\n\
+                     Content-Type: application/octet-stream\r\n\r\n"
+                )
+                .as_bytes(),
+            ),
+            None => body.extend_from_slice(
+                format!("Content-Disposition: form-data; name=\"{name}\"\r\n\r\n").as_bytes(),
+            ),
+        }
+        body.extend_from_slice(data);
+        body.extend_from_slice(b"\r\n");
+    }
+    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
+    (format!("multipart/form-data; boundary={boundary}"), body)
+}
+
+fn metadata(extra: Value) -> Vec<u8> {
+    let mut m = json!({"intrinsics": {"fx": 80.0, "fy": 80.0, "cx": 48.0, "cy": 32.0}});
+    if let (Some(m), Some(extra)) = (m.as_object_mut(), extra.as_object()) {
+        m.extend(extra.clone());
+    }
+    serde_json::to_vec(&m).expect("json")
+}
+
+// ---------------------------------------------------------------------------------------------
+// The stand-in compute
+
+/// Reads a frame's source index from its index block.
+fn frame_index(image: &GrayImage) -> u32 {
+    let mut sum = 0.0;
+    for y in 2..BLOCK - 2 {
+        for x in 2..BLOCK - 2 {
+            sum += image.get_pixel(x, y).0[0] as f64;
+        }
+    }
+    let mean = sum / ((BLOCK - 4) * (BLOCK - 4)) as f64;
+    ((mean - BASE) / STEP).round().max(0.0) as u32
+}
+
+/// Answers the fixture trajectory's exact poses; fails pairs ending on [`BLURRED_FRAME`] and
+/// panics on a frame whose index is `panic_on`.
+struct TableCompute {
+    panic_on: Option<u32>,
+}
+
+impl Compute for TableCompute {
+    fn extract(&mut self, image: &GrayImage) -> Result<(Features, StageTimings), PipelineError> {
+        let k = frame_index(image);
+        assert_ne!(Some(k), self.panic_on, "stand-in panics on frame {k}");
+        let mut timings = StageTimings::default();
+        timings.add("features", 1.0);
+        let keypoint = Keypoint {
+            x: k as f32,
+            y: 3.0,
+            score: 1.0,
+            scale: 1.0,
+            angle: 0.0,
+        };
+        let features = Features {
+            width: image.width(),
+            height: image.height(),
+            keypoints: vec![keypoint],
+            descriptor_dim: 1,
+            descriptors: vec![k as f32],
+        };
+        Ok((features, timings))
+    }
+
+    fn estimate_pair(
+        &mut self,
+        a: &Features,
+        b: &Features,
+        _: &Intrinsics,
+        _: &Intrinsics,
+    ) -> PairEstimate {
+        let (i, j) = (a.keypoints[0].x as u32, b.keypoints[0].x as u32);
+        let mut out = PairEstimate {
+            matches: vec![Match {
+                a: 0,
+                b: 0,
+                distance: 0.0,
+            }],
+            inliers: vec![true],
+            ..PairEstimate::default()
+        };
+        out.timings.add("matching", 0.5);
+        if j == BLURRED_FRAME {
+            out.inliers = vec![false];
+            out.failure = Some(BLURRED_REASON.into());
+        } else {
+            out.pose = Some(gt_j_from_i(i, j));
+            out.num_inliers = 1;
+            out.confidence = 1.0;
+        }
+        out
+    }
+}
+
+fn table_factory(panic_on: Option<u32>) -> ComputeFactory {
+    Arc::new(move || Ok(Box::new(TableCompute { panic_on }) as Box<dyn Compute>))
+}
+
+// ---------------------------------------------------------------------------------------------
+// The service under test
+
+/// One test's service: database, blob directory, router state and (optionally) workers.
+struct Svc {
+    state: AppState,
+    store: Store,
+    blobs: Blobs,
+    pool: Option<WorkerPool>,
+    _dir: tempfile::TempDir,
+}
+
+#[derive(Clone, Copy, Debug)]
+enum Backend {
+    Sqlite,
+    Postgres,
+}
+
+async fn database_url(backend: Backend, dir: &Path) -> Option<String> {
+    match backend {
+        Backend::Sqlite => Some(format!("sqlite://{}", dir.join("dashpose.db").display())),
+        Backend::Postgres => {
+            let Ok(base) = std::env::var(POSTGRES_URL_VAR) else {
+                eprintln!("skipping the Postgres half: {POSTGRES_URL_VAR} is not set (source scripts/postgres.sh)");
+                return None;
+            };
+            let schema = format!("api_{}", uuid::Uuid::new_v4().simple());
+            let admin = sqlx::PgPool::connect(&base)
+                .await
+                .expect("connect to test Postgres");
+            sqlx::query(&format!("CREATE SCHEMA {schema}"))
+                .execute(&admin)
+                .await
+                .expect("schema");
+            admin.close().await;
+            let sep = if base.contains('?') { '&' } else { '?' };
+            Some(format!("{base}{sep}options[search_path]={schema}"))
+        }
+    }
+}
+
+fn worker_config(threads: usize) -> WorkerConfig {
+    WorkerConfig {
+        threads,
+        poll: Duration::from_millis(50),
+        shutdown_grace: Duration::from_secs(5),
+        name: "test".into(),
+        ..WorkerConfig::default()
+    }
+}
+
+impl Svc {
+    /// `None` when the backend is not available (Postgres without the env var).
+    async fn start(backend: Backend, workers: Option<ComputeFactory>) -> Option<Svc> {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let url = database_url(backend, dir.path()).await?;
+        let store = Store::connect(&url, StoreOptions::default())
+            .await
+            .expect("connect");
+        store.migrate().await.expect("migrate");
+        let blobs = Blobs::open(dir.path().join("data")).expect("blobs");
+        let state = AppState::new(
+            store.clone(),
+            blobs.clone(),
+            64 << 20,
+            DecodeLimits::default(),
+        );
+        let mut svc = Svc {
+            state,
+            store,
+            blobs,
+            pool: None,
+            _dir: dir,
+        };
+        if let Some(factory) = workers {
+            svc.start_workers(factory, 2);
+        }
+        Some(svc)
+    }
+
+    fn start_workers(&mut self, factory: ComputeFactory, threads: usize) {
+        let pool = WorkerPool::spawn(
+            self.store.clone(),
+            self.blobs.clone(),
+            worker_config(threads),
+            factory,
+        )
+        .expect("workers");
+        self.pool = Some(pool);
+    }
+
+    async fn stop(self) {
+        if let Some(pool) = self.pool {
+            pool.shutdown().await;
+        }
+    }
+
+    async fn call(&self, request: Request<Body>) -> (StatusCode, axum::http::HeaderMap, Value) {
+        let response = api::router(self.state.clone())
+            .oneshot(request)
+            .await
+            .expect("router");
+        let (parts, body) = response.into_parts();
+        let bytes = axum::body::to_bytes(body, 64 << 20).await.expect("body");
+        let value = serde_json::from_slice(&bytes)
+            .unwrap_or_else(|_| Value::String(String::from_utf8_lossy(&bytes).into()));
+        (parts.status, parts.headers, value)
+    }
+
+    async fn get(&self, path: &str) -> (StatusCode, Value) {
+        let (status, _, body) = self
+            .call(Request::get(path).body(Body::empty()).expect("request"))
+            .await;
+        (status, body)
+    }
+
+    async fn post(&self, path: &str) -> (StatusCode, Value) {
+        let (status, _, body) = self
+            .call(Request::post(path).body(Body::empty()).expect("request"))
+            .await;
+        (status, body)
+    }
+
+    async fn upload(
+        &self,
+        parts: &[Part<'_>],
+        key: Option<&str>,
+    ) -> (StatusCode, axum::http::HeaderMap, Value) {
+        let (content_type, body) = multipart(parts);
+        let mut request = Request::post("/clips").header("content-type", content_type);
+        if let Some(key) = key {
+            request = request.header("idempotency-key", key);
+        }
+        self.call(request.body(Body::from(body)).expect("request"))
+            .await
+    }
+
+    /// Polls `GET /jobs/{id}` until the job is final.
+    async fn wait_final(&self, job: &str) -> Value {
+        let start = Instant::now();
+        loop {
+            let (status, body) = self.get(&format!("/jobs/{job}")).await;
+            assert_eq!(status, StatusCode::OK, "{body}");
+            if ["succeeded", "failed", "canceled"].contains(&body["status"].as_str().unwrap_or(""))
+            {
+                return body;
+            }
+            assert!(
+                start.elapsed() < JOB_DEADLINE,
+                "job {job} not final after {JOB_DEADLINE:?}: {body}"
+            );
+            tokio::time::sleep(Duration::from_millis(30)).await;
+        }
+    }
+
+    fn clip_dirs(&self) -> usize {
+        std::fs::read_dir(self.blobs.root().join("clips"))
+            .map(|d| d.count())
+            .unwrap_or(0)
+    }
+}
+
+/// Instantiates `$test(backend)` for SQLite and Postgres.
+macro_rules! both {
+    ($($test:ident),+ $(,)?) => {
+        $(mod $test {
+            #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+            async fn sqlite() {
+                super::$test(super::Backend::Sqlite).await;
+            }
+
+            #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+            async fn postgres() {
+                super::$test(super::Backend::Postgres).await;
+            }
+        })+
+    };
+}
+
+both!(
+    zip_upload_runs_prepare_pairs_finalize_and_serves_poses_trajectory_metrics,
+    bad_uploads_are_4xx_naming_the_field_and_store_nothing,
+    corrupt_videos_fail_their_job_with_the_reason_and_the_worker_serves_on,
+    idempotency_key_answers_the_first_clip_and_job,
+    cancel_then_retry_resumes_the_job,
+    a_panicking_task_fails_its_job_and_the_thread_serves_on,
+    real_pipeline_job_ends_final_with_a_recorded_reason,
+);
+
+fn approx(a: &Value, b: f64, tol: f64) -> bool {
+    a.as_f64().is_some_and(|a| (a - b).abs() <= tol)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Tests
+
+async fn zip_upload_runs_prepare_pairs_finalize_and_serves_poses_trajectory_metrics(
+    backend: Backend,
+) {
+    let Some(svc) = Svc::start(backend, Some(table_factory(None))).await else {
+        return;
+    };
+    let meta = metadata(
+        json!({"pairs": {"min_gap": 1, "max_gap": 2}, "vehicle_id": "car-7",
+                               "captured_at": "2026-12-13T10:00:00Z"}),
+    );
+    let (status, headers, body) = svc
+        .upload(
+            &[
+                ("metadata", None, meta),
+                ("frames", Some("clip.zip"), frames_zip(FRAMES)),
+                (
+                    "ground_truth",
+                    Some("poses.txt"),
+                    poses_txt(FRAMES).into_bytes(),
+                ),
+            ],
+            None,
+        )
+        .await;
+    assert_eq!(status, StatusCode::ACCEPTED, "{body}");
+    let job = body["job_id"].as_str().expect("job id").to_string();
+    assert_eq!(headers["location"], format!("/jobs/{job}").as_str());
+    let final_job = svc.wait_final(&job).await;
+    assert_eq!(final_job["status"], "succeeded", "{final_job}");
+    // Gaps 1..=2 over 10 frames: 9 + 8 pairs.
+    let planned = 17;
+    assert_eq!(
+        final_job["progress"],
+        json!({"done": planned, "total": planned})
+    );
+    for stage in ["decode", "features", "matching"] {
+        assert!(
+            final_job["timings"][stage].as_f64().is_some(),
+            "timings lack {stage}: {final_job}"
+        );
+    }
+
+    let (status, poses) = svc.get(&format!("/jobs/{job}/poses")).await;
+    assert_eq!(status, StatusCode::OK);
+    let pairs = poses["pairs"].as_array().expect("pairs");
+    assert_eq!(pairs.len(), planned as usize);
+    for pair in pairs {
+        let [i, j] = [0, 1].map(|k| pair["frames"][k].as_u64().expect("frame") as u32);
+        if j == BLURRED_FRAME {
+            assert_eq!(pair["status"], "failed");
+            assert_eq!(pair["failure"], BLURRED_REASON);
+            assert!(pair["pose"].is_null());
+            continue;
+        }
+        assert_eq!(pair["status"], "ok", "{pair}");
+        assert!(pair["prior"].is_null(), "no regressor yet");
+        let truth = gt_j_from_i(i, j).with_unit_translation();
+        let q = truth.quaternion_wxyz();
+        let t = truth.translation;
+        let pose = &pair["pose"];
+        // Served values went through f64 JSON: equal to rounding.
+        for (k, v) in q.iter().enumerate() {
+            assert!(approx(&pose["rotation_wxyz"][k], *v, 1e-9), "{pair}");
+        }
+        for (k, v) in [t.x, t.y, t.z].iter().enumerate() {
+            assert!(approx(&pose["translation"][k], *v, 1e-9), "{pair}");
+        }
+        let r = truth.rotation.matrix();
+        for row in 0..3 {
+            for col in 0..3 {
+                assert!(
+                    approx(&pose["rotation_matrix"][row][col], r[(row, col)], 1e-9),
+                    "{pair}"
+                );
+            }
+        }
+    }
+    // The chain reaches every frame but the blurred one; through unit consecutive steps it equals
+    // the ground truth up to frame 6 (frame 8 is reached over a 2-frame gap, scaled to 1).
+    let trajectory = poses["trajectory"].as_array().expect("trajectory");
+    let frames: BTreeSet<u64> = trajectory
+        .iter()
+        .map(|p| p["frame"].as_u64().expect("frame"))
+        .collect();
+    let expected: BTreeSet<u64> = (0..FRAMES as u64)
+        .filter(|k| *k != BLURRED_FRAME as u64)
+        .collect();
+    assert_eq!(frames, expected);
+    for point in trajectory
+        .iter()
+        .filter(|p| p["frame"].as_u64() < Some(BLURRED_FRAME as u64))
+    {
+        let k = point["frame"].as_u64().expect("frame") as u32;
+        let gt = gt_w_from_k(k).translation;
+        for (c, v) in [gt.x, gt.y, gt.z].iter().enumerate() {
+            // k chained compositions in f64.
+            assert!(
+                approx(&point["position"][c], *v, 1e-9),
+                "frame {k}: {point}"
+            );
+        }
+    }
+
+    let (status, matches) = svc.get(&format!("/jobs/{job}/matches?pair=0")).await;
+    assert_eq!(status, StatusCode::OK, "{matches}");
+    assert_eq!(matches["frames"], json!([0, 1]));
+    assert_eq!(matches["matches"], json!([[0, 0]]));
+    assert_eq!(matches["inliers"], json!([true]));
+    assert_eq!(matches["keypoints_i"][0][0], 0.0);
+    let (status, _) = svc
+        .get(&format!("/jobs/{job}/matches?pair={planned}"))
+        .await;
+    assert_eq!(status, StatusCode::NOT_FOUND);
+
+    // Two pairs end on the blurred frame and count as infinite error; the others are exact, so
+    // every AUC is the share of exact pairs.
+    let (status, metrics) = svc.get(&format!("/jobs/{job}/metrics")).await;
+    assert_eq!(status, StatusCode::OK, "{metrics}");
+    assert_eq!(metrics["pairs"], planned);
+    assert_eq!(metrics["failures"], 2);
+    let share = (planned - 2) as f64 / planned as f64;
+    for auc in ["auc5", "auc10", "auc20"] {
+        // Errors of exact poses are ~1e-6 degrees (acos near 1); the AUC moves by error/threshold.
+        assert!(approx(&metrics[auc], share, 1e-5), "{auc}: {metrics}");
+    }
+    assert_eq!(
+        metrics["per_pair"].as_array().map(Vec::len),
+        Some(planned as usize)
+    );
+
+    let clip = final_job["clip_id"].as_str().expect("clip id");
+    let (status, clip_view) = svc.get(&format!("/clips/{clip}")).await;
+    assert_eq!(status, StatusCode::OK);
+    assert_eq!(clip_view["frame_count"], FRAMES);
+    assert_eq!(clip_view["vehicle_id"], "car-7");
+    assert_eq!(clip_view["captured_at"], "2026-12-13T10:00:00.000Z");
+    assert_eq!(clip_view["job_ids"], json!([job]));
+
+    // A second (tar) clip, then the listing: filters and a cursor walk over both.
+    let (status, _, second) = svc
+        .upload(
+            &[
+                ("metadata", None, metadata(json!({}))),
+                ("frames", None, frames_tar(4)),
+            ],
+            None,
+        )
+        .await;
+    assert_eq!(status, StatusCode::ACCEPTED, "{second}");
+    let second_job = second["job_id"].as_str().expect("job").to_string();
+    assert_eq!(svc.wait_final(&second_job).await["status"], "succeeded");
+    let (_, page) = svc.get("/jobs?vehicle_id=car-7").await;
+    assert_eq!(page["jobs"].as_array().map(Vec::len), Some(1));
+    let (_, first_page) = svc.get("/jobs?status=succeeded&limit=1").await;
+    assert_eq!(
+        first_page["jobs"][0]["id"],
+        second_job.as_str(),
+        "newest first"
+    );
+    let cursor = first_page["next_cursor"].as_str().expect("cursor");
+    let (_, next) = svc
+        .get(&format!("/jobs?status=succeeded&limit=1&cursor={cursor}"))
+        .await;
+    assert_eq!(next["jobs"][0]["id"], job.as_str());
+    let (status, bad) = svc.get("/jobs?status=paused").await;
+    assert_eq!(
+        (status, bad["code"].as_str()),
+        (StatusCode::BAD_REQUEST, Some("invalid_field"))
+    );
+    let (status, no_metrics) = svc.get(&format!("/jobs/{second_job}/metrics")).await;
+    assert_eq!(
+        status,
+        StatusCode::NOT_FOUND,
+        "no ground truth: {no_metrics}"
+    );
+
+    let (status, text) = svc.get("/metrics").await;
+    assert_eq!(status, StatusCode::OK);
+    let text = text.as_str().unwrap_or_default();
+    assert!(
+        text.contains("dashpose_jobs{status=\"succeeded\"} 2"),
+        "{text}"
+    );
+    assert!(text.contains("route=\"/jobs/{id}/poses\""), "{text}");
+    svc.stop().await;
+}
+
+async fn bad_uploads_are_4xx_naming_the_field_and_store_nothing(backend: Backend) {
+    let Some(svc) = Svc::start(backend, None).await else {
+        return;
+    };
+    let zip = frames_zip(3);
+    let png = png_bytes(0);
+    // A zip whose one entry declares ~4 GiB uncompressed: patch the size fields of the local
+    // header (offset 22) and the central directory entry (offset 24).
+    let mut huge = zip_of(&[("000000.png".to_string(), png.clone())]);
+    let central = huge
+        .windows(4)
+        .position(|w| w == b"PK\x01\x02")
+        .expect("central directory");
+    huge[22..26].copy_from_slice(&0xFFFF_FFF0u32.to_le_bytes());
+    huge[central + 24..central + 28].copy_from_slice(&0xFFFF_FFF0u32.to_le_bytes());
+    let cases: Vec<(&str, Vec<Part<'_>>, StatusCode, &str)> = vec![
+        (
+            "no metadata",
+            vec![("frames", None, zip.clone())],
+            StatusCode::BAD_REQUEST,
+            "metadata: required",
+        ),
+        (
+            "no clip",
+            vec![("metadata", None, metadata(json!({})))],
+            StatusCode::BAD_REQUEST,
+            "video or frames: required",
+        ),
+        (
+            "missing intrinsics",
+            vec![
+                ("metadata", None, br#"{"vehicle_id":"v"}"#.to_vec()),
+                ("frames", None, zip.clone()),
+            ],
+            StatusCode::BAD_REQUEST,
+            "metadata.intrinsics: required",
+        ),
+        (
+            "negative focal length",
+            vec![
+                (
+                    "metadata",
+                    None,
+                    br#"{"intrinsics":{"fx":-80,"fy":80,"cx":48,"cy":32}}"#.to_vec(),
+                ),
+                ("frames", None, zip.clone()),
+            ],
+            StatusCode::BAD_REQUEST,
+            "metadata.intrinsics.fx: must be a positive",
+        ),
+        (
+            "pairs outside the frames",
+            vec![
+                (
+                    "metadata",
+                    None,
+                    metadata(json!({"pairs": [[0, 1], [1, 5]]})),
+                ),
+                ("frames", None, zip.clone()),
+            ],
+            StatusCode::BAD_REQUEST,
+            "metadata.pairs: pairs[1] = [1, 5] is outside",
+        ),
+        (
+            "zip with ../",
+            vec![
+                ("metadata", None, metadata(json!({}))),
+                ("frames", None, zip_of(&[("../x.png".into(), png.clone())])),
+            ],
+            StatusCode::BAD_REQUEST,
+            "frames: archive entry `../x.png` has an unsafe path",
+        ),
+        (
+            "huge declared size",
+            vec![
+                ("metadata", None, metadata(json!({}))),
+                ("frames", None, huge),
+            ],
+            StatusCode::BAD_REQUEST,
+            "frames: archive entry `000000.png` is 4294967280 bytes",
+        ),
+        (
+            "non-image entry",
+            vec![
+                ("metadata", None, metadata(json!({}))),
+                (
+                    "frames",
+                    None,
+                    zip_of(&[
+                        ("000000.png".into(), png.clone()),
+                        ("notes.txt".into(), b"hi".to_vec()),
+                    ]),
+                ),
+            ],
+            StatusCode::BAD_REQUEST,
+            "frames: archive entry `notes.txt` is not a PNG or JPEG",
+        ),
+        (
+            "fps on frames",
+            vec![
+                ("metadata", None, metadata(json!({"sampling": {"fps": 5}}))),
+                ("frames", None, zip.clone()),
+            ],
+            StatusCode::BAD_REQUEST,
+            "metadata.sampling.fps",
+        ),
+        (
+            "frames that are not an archive",
+            vec![
+                ("metadata", None, metadata(json!({}))),
+                ("frames", None, png.clone()),
+            ],
+            StatusCode::BAD_REQUEST,
+            "frames: is neither a zip nor a tar",
+        ),
+        (
+            "short ground truth",
+            vec![
+                ("metadata", None, metadata(json!({}))),
+                ("frames", None, zip.clone()),
+                ("ground_truth", None, poses_txt(2).into_bytes()),
+            ],
+            StatusCode::BAD_REQUEST,
+            "ground_truth: has 2 poses",
+        ),
+        (
+            "malformed ground truth",
+            vec![
+                ("metadata", None, metadata(json!({}))),
+                ("frames", None, zip.clone()),
+                ("ground_truth", None, b"1 2 3\n".to_vec()),
+            ],
+            StatusCode::BAD_REQUEST,
+            "ground_truth: line 1: 3 numbers",
+        ),
+        (
+            "unknown part",
+            vec![
+                ("metadata", None, metadata(json!({}))),
+                ("frames", None, zip.clone()),
+                ("extra", None, vec![1]),
+            ],
+            StatusCode::BAD_REQUEST,
+            "part `extra`",
+        ),
+        (
+            "video and frames",
+            vec![
+                ("metadata", None, metadata(json!({}))),
+                ("frames", None, zip.clone()),
+                ("video", None, vec![1, 2]),
+            ],
+            StatusCode::BAD_REQUEST,
+            "video: only one of video and frames",
+        ),
+        (
+            "empty video",
+            vec![
+                ("metadata", None, metadata(json!({}))),
+                ("video", None, Vec::new()),
+            ],
+            StatusCode::BAD_REQUEST,
+            "video: is empty",
+        ),
+    ];
+    for (what, parts, status, message) in cases {
+        let (got, _, body) = svc.upload(&parts, None).await;
+        assert_eq!(got, status, "{what}: {body}");
+        assert!(body["code"].is_string(), "{what}: {body}");
+        let text = body["message"].as_str().unwrap_or_default();
+        assert!(
+            text.starts_with(message),
+            "{what}: `{text}` should start with `{message}`"
+        );
+    }
+    // Not multipart at all.
+    let (status, _, body) = svc
+        .call(
+            Request::post("/clips")
+                .header("content-type", "application/json")
+                .body(Body::from("{}"))
+                .expect("req"),
+        )
+        .await;
+    assert_eq!(
+        (status, body["code"].as_str()),
+        (
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            Some("unsupported_media_type")
+        )
+    );
+    // Unknown ids and paths answer the same JSON error shape.
+    let (status, body) = svc.get("/jobs/not-a-uuid").await;
+    assert_eq!(
+        (status, body["code"].as_str()),
+        (StatusCode::BAD_REQUEST, Some("invalid_field"))
+    );
+    let (status, body) = svc.get(&format!("/jobs/{}", uuid::Uuid::now_v7())).await;
+    assert_eq!(
+        (status, body["code"].as_str()),
+        (StatusCode::NOT_FOUND, Some("not_found"))
+    );
+    let (status, body) = svc.get("/nope").await;
+    assert_eq!(
+        (status, body["code"].as_str()),
+        (StatusCode::NOT_FOUND, Some("not_found"))
+    );
+    // Nothing was stored: no clip directory, no job, no temp file.
+    assert_eq!(svc.clip_dirs(), 0);
+    let (_, page) = svc.get("/jobs").await;
+    assert_eq!(page["jobs"], json!([]));
+    let temps = std::fs::read_dir(svc.blobs.root().join("tmp"))
+        .map(|d| d.count())
+        .unwrap_or(0);
+    assert_eq!(temps, 0, "no temp files left behind");
+    svc.stop().await;
+}
+
+async fn corrupt_videos_fail_their_job_with_the_reason_and_the_worker_serves_on(backend: Backend) {
+    if !ffmpeg_available() {
+        return;
+    }
+    let Some(svc) = Svc::start(backend, Some(table_factory(None))).await else {
+        return;
+    };
+    let dir = tempfile::tempdir().expect("dir");
+    let mp4 = frames_mp4(FRAMES, dir.path());
+    // MP4 keeps its index (moov) at the end: cut in half, it cannot be decoded at all.
+    let truncated = mp4[..mp4.len() / 2].to_vec();
+    let garbage = vec![0x5au8; 8192];
+    let mut jobs = Vec::new();
+    for (what, video) in [
+        ("truncated", truncated),
+        ("garbage", garbage),
+        ("good", mp4),
+    ] {
+        let (status, _, body) = svc
+            .upload(
+                &[
+                    ("metadata", None, metadata(json!({}))),
+                    ("video", Some("c.mp4"), video),
+                ],
+                None,
+            )
+            .await;
+        assert_eq!(status, StatusCode::ACCEPTED, "{what}: {body}");
+        jobs.push((what, body["job_id"].as_str().expect("job").to_string()));
+    }
+    for (what, job) in &jobs {
+        let view = svc.wait_final(job).await;
+        if *what == "good" {
+            assert_eq!(view["status"], "succeeded", "{view}");
+            assert_eq!(view["progress"]["total"], FRAMES - 1);
+            // The video's frames kept their order and index blocks through H.264: every pair but
+            // the one into the blurred frame has a pose, and the chain stops before that frame.
+            let (_, poses) = svc.get(&format!("/jobs/{job}/poses")).await;
+            let ok = poses["pairs"]
+                .as_array()
+                .map(|p| p.iter().filter(|p| p["status"] == "ok").count());
+            assert_eq!(ok, Some((FRAMES - 2) as usize), "{poses}");
+            assert_eq!(
+                poses["trajectory"].as_array().map(Vec::len),
+                Some(BLURRED_FRAME as usize)
+            );
+        } else {
+            assert_eq!(view["status"], "failed", "{what}: {view}");
+            let error = view["error"].as_str().unwrap_or_default();
+            assert!(
+                error.contains("ffmpeg could not decode the video"),
+                "{what}: {error}"
+            );
+            assert_eq!(view["stage"], "prepare");
+        }
+    }
+    svc.stop().await;
+}
+
+async fn idempotency_key_answers_the_first_clip_and_job(backend: Backend) {
+    let Some(svc) = Svc::start(backend, None).await else {
+        return;
+    };
+    let parts = [
+        ("metadata", None, metadata(json!({}))),
+        ("frames", None, frames_zip(3)),
+    ];
+    let (s1, _, first) = svc.upload(&parts, Some("upload-42")).await;
+    let (s2, h2, again) = svc.upload(&parts, Some("upload-42")).await;
+    assert_eq!((s1, s2), (StatusCode::ACCEPTED, StatusCode::ACCEPTED));
+    assert_eq!(
+        first, again,
+        "a retried upload answers the first clip and job"
+    );
+    assert_eq!(
+        h2["location"],
+        format!("/jobs/{}", first["job_id"].as_str().expect("job")).as_str()
+    );
+    assert_eq!(svc.clip_dirs(), 1, "the retry stored no second copy");
+    let (_, _, other) = svc.upload(&parts, Some("upload-43")).await;
+    assert_ne!(other["clip_id"], first["clip_id"]);
+    let (_, page) = svc.get("/jobs").await;
+    assert_eq!(page["jobs"].as_array().map(Vec::len), Some(2));
+    let (status, _, body) = svc
+        .call(
+            Request::post("/clips")
+                .header("idempotency-key", "")
+                .body(Body::empty())
+                .expect("req"),
+        )
+        .await;
+    assert_eq!(status, StatusCode::BAD_REQUEST, "{body}");
+    svc.stop().await;
+}
+
+async fn cancel_then_retry_resumes_the_job(backend: Backend) {
+    let Some(mut svc) = Svc::start(backend, None).await else {
+        return;
+    };
+    let (_, _, body) = svc
+        .upload(
+            &[
+                ("metadata", None, metadata(json!({}))),
+                ("frames", None, frames_zip(4)),
+            ],
+            None,
+        )
+        .await;
+    let job = body["job_id"].as_str().expect("job").to_string();
+    let (status, view) = svc.get(&format!("/jobs/{job}")).await;
+    assert_eq!(
+        (status, view["status"].as_str()),
+        (StatusCode::OK, Some("queued"))
+    );
+    let (status, view) = svc.post(&format!("/jobs/{job}/cancel")).await;
+    assert_eq!(
+        (status, view["status"].as_str()),
+        (StatusCode::OK, Some("canceled")),
+        "{view}"
+    );
+    let (status, body) = svc.get(&format!("/jobs/{job}/metrics")).await;
+    assert_eq!(status, StatusCode::NOT_FOUND, "{body}");
+    let (status, view) = svc.post(&format!("/jobs/{job}/retry")).await;
+    assert_eq!(
+        (status, view["status"].as_str()),
+        (StatusCode::ACCEPTED, Some("queued")),
+        "{view}"
+    );
+    let (status, body) = svc.post(&format!("/jobs/{job}/retry")).await;
+    assert_eq!(
+        (status, body["code"].as_str()),
+        (StatusCode::CONFLICT, Some("conflict")),
+        "retry of a queued job"
+    );
+    svc.start_workers(table_factory(None), 1);
+    assert_eq!(svc.wait_final(&job).await["status"], "succeeded");
+    let (status, body) = svc.post(&format!("/jobs/{job}/cancel")).await;
+    assert_eq!(
+        status,
+        StatusCode::CONFLICT,
+        "cancel of a finished job: {body}"
+    );
+    svc.stop().await;
+}
+
+async fn a_panicking_task_fails_its_job_and_the_thread_serves_on(backend: Backend) {
+    // One compute thread, so the job after the panic runs on the thread that panicked.
+    let Some(mut svc) = Svc::start(backend, None).await else {
+        return;
+    };
+    svc.start_workers(table_factory(Some(2)), 1);
+    let (_, _, bad) = svc
+        .upload(
+            &[
+                ("metadata", None, metadata(json!({}))),
+                ("frames", None, frames_zip(4)),
+            ],
+            None,
+        )
+        .await;
+    let bad = svc.wait_final(bad["job_id"].as_str().expect("job")).await;
+    assert_eq!(bad["status"], "failed");
+    let error = bad["error"].as_str().unwrap_or_default();
+    assert!(
+        error.contains("panicked") && error.contains("stand-in panics on frame 2"),
+        "{error}"
+    );
+    // Frames 0 and 1 only: no panic.
+    let (_, _, good) = svc
+        .upload(
+            &[
+                ("metadata", None, metadata(json!({}))),
+                ("frames", None, frames_zip(2)),
+            ],
+            None,
+        )
+        .await;
+    assert_eq!(
+        svc.wait_final(good["job_id"].as_str().expect("job")).await["status"],
+        "succeeded"
+    );
+    svc.stop().await;
+}
+
+async fn real_pipeline_job_ends_final_with_a_recorded_reason(backend: Backend) {
+    let Some(svc) = Svc::start(backend, Some(pipeline_factory(PipelineConfig::default()))).await
+    else {
+        return;
+    };
+    let (_, _, body) = svc
+        .upload(
+            &[
+                ("metadata", None, metadata(json!({}))),
+                ("frames", None, frames_zip(3)),
+            ],
+            None,
+        )
+        .await;
+    let job = body["job_id"].as_str().expect("job").to_string();
+    let view = svc.wait_final(&job).await;
+    let (_, poses) = svc.get(&format!("/jobs/{job}/poses")).await;
+    match view["status"].as_str() {
+        // Today: no feature extractor has landed, so prepare fails and says so.
+        Some("failed") => {
+            let error = view["error"].as_str().unwrap_or_default();
+            assert!(!error.is_empty() && view["stage"] == "prepare", "{view}");
+        }
+        // Once it has: every planned pair is served, each with a pose or a reason.
+        Some("succeeded") => {
+            let pairs = poses["pairs"].as_array().expect("pairs");
+            assert_eq!(pairs.len(), 2);
+            for pair in pairs {
+                assert!(
+                    pair["status"] == "ok" || pair["failure"].is_string(),
+                    "{pair}"
+                );
+            }
+        }
+        other => panic!("unexpected final status {other:?}: {view}"),
+    }
+    svc.stop().await;
+}
+
+// ---------------------------------------------------------------------------------------------
+// A real listener
+
+/// Minimal HTTP/1.1 client over a TCP stream (`Connection: close`, chunked bodies decoded).
+fn http(
+    addr: SocketAddr,
+    method: &str,
+    path: &str,
+    headers: &[(&str, String)],
+    body: &[u8],
+) -> (u16, String) {
+    let mut stream = std::net::TcpStream::connect(addr).expect("connect");
+    stream
+        .set_read_timeout(Some(JOB_DEADLINE))
+        .expect("timeout");
+    let mut request = format!(
+        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Length: {}\r\n",
+        body.len()
+    );
+    for (k, v) in headers {
+        request.push_str(&format!("{k}: {v}\r\n"));
+    }
+    request.push_str("\r\n");
+    stream.write_all(request.as_bytes()).expect("write");
+    stream.write_all(body).expect("write body");
+    let mut raw = Vec::new();
+    stream.read_to_end(&mut raw).expect("read");
+    let split = raw
+        .windows(4)
+        .position(|w| w == b"\r\n\r\n")
+        .expect("header end");
+    let head = String::from_utf8_lossy(&raw[..split]).to_string();
+    let status = head
+        .split_whitespace()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .expect("status");
+    let mut rest = &raw[split + 4..];
+    let body = if head
+        .to_ascii_lowercase()
+        .contains("transfer-encoding: chunked")
+    {
+        let mut out = Vec::new();
+        loop {
+            let line_end = rest
+                .windows(2)
+                .position(|w| w == b"\r\n")
+                .expect("chunk size");
+            let size = usize::from_str_radix(String::from_utf8_lossy(&rest[..line_end]).trim(), 16)
+                .expect("hex");
+            if size == 0 {
+                break;
+            }
+            out.extend_from_slice(&rest[line_end + 2..line_end + 2 + size]);
+            rest = &rest[line_end + 4 + size..];
+        }
+        out
+    } else {
+        rest.to_vec()
+    };
+    (status, String::from_utf8_lossy(&body).into_owned())
+}
+
+fn http_json(addr: SocketAddr, method: &str, path: &str) -> (u16, Value) {
+    let (status, body) = http(addr, method, path, &[], b"");
+    (
+        status,
+        serde_json::from_str(&body).unwrap_or(Value::String(body)),
+    )
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn real_listener_serves_an_upload_events_docs_and_shuts_down_on_request() {
+    let svc = Svc::start(Backend::Sqlite, Some(table_factory(None)))
+        .await
+        .expect("sqlite");
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .expect("bind");
+    let addr = listener.local_addr().expect("addr");
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(api::serve(listener, svc.state.clone(), async {
+        let _ = stopped.await;
+    }));
+    let result = tokio::task::spawn_blocking(move || {
+        let (content_type, body) = multipart(&[
+            (
+                "metadata",
+                None,
+                metadata(json!({"sampling": {"every_nth": 2}})),
+            ),
+            ("frames", None, frames_zip(FRAMES)),
+        ]);
+        let (status, created) = http(
+            addr,
+            "POST",
+            "/clips",
+            &[("Content-Type", content_type)],
+            &body,
+        );
+        assert_eq!(status, 202, "{created}");
+        let created: Value = serde_json::from_str(&created).expect("json");
+        let job = created["job_id"].as_str().expect("job").to_string();
+        // The event stream ends after the job is final: read it whole.
+        let (status, events) = http(addr, "GET", &format!("/jobs/{job}/events"), &[], b"");
+        assert_eq!(status, 200);
+        assert!(events.contains("event: progress"), "{events}");
+        assert!(
+            events.trim_end().ends_with("data: {}") && events.contains("event: end"),
+            "{events}"
+        );
+        assert!(events.contains("\"status\":\"succeeded\""), "{events}");
+        // every_nth = 2 over 10 frames: 5 frames, 4 consecutive pairs.
+        let (_, view) = http_json(addr, "GET", &format!("/jobs/{job}"));
+        assert_eq!(view["progress"], json!({"done": 4, "total": 4}), "{view}");
+        let (_, poses) = http_json(addr, "GET", &format!("/jobs/{job}/poses"));
+        assert_eq!(poses["pairs"][1]["frames"], json!([1, 2]));
+        assert_eq!(
+            poses["pairs"][1]["status"], "ok",
+            "sampled frame 2 = source 4: {poses}"
+        );
+        let (status, doc) = http_json(addr, "GET", "/openapi.json");
+        assert_eq!(status, 200);
+        assert_eq!(doc["openapi"], "3.1.0");
+        let (status, docs) = http(addr, "GET", "/docs", &[], b"");
+        assert!(
+            status == 200 && docs.contains("/openapi.json") && !docs.contains("https://"),
+            "docs must work offline"
+        );
+        let (status, ready) = http_json(addr, "GET", "/readyz");
+        assert_eq!((status, ready["status"].as_str()), (200, Some("ready")));
+        let (status, _) = http_json(addr, "DELETE", "/jobs");
+        assert_eq!(status, 405);
+    })
+    .await;
+    let _ = stop.send(());
+    let served = tokio::time::timeout(Duration::from_secs(10), server).await;
+    svc.stop().await;
+    if let Err(panic) = result {
+        std::panic::resume_unwind(panic.into_panic());
+    }
+    assert!(
+        matches!(served, Ok(Ok(Ok(())))),
+        "the server stops when asked: {served:?}"
+    );
+}
+
+// ---------------------------------------------------------------------------------------------
+// The binary
+
+/// `dashpose serve` on port 0 answers, then exits 0 on SIGTERM.
+#[test]
+fn serve_binary_exits_cleanly_on_sigterm() {
+    let dir = tempfile::tempdir().expect("dir");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_dashpose"))
+        .args([
+            "serve",
+            "--listen",
+            "127.0.0.1:0",
+            "--workers",
+            "1",
+            "--data-dir",
+        ])
+        .arg(dir.path())
+        .env("RUST_LOG", "info")
+        .env("NO_COLOR", "1")
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("spawn dashpose serve");
+    let stderr = child.stderr.take().expect("stderr");
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        use std::io::BufRead;
+        for line in std::io::BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+        {
+            let _ = tx.send(line);
+        }
+    });
+    let addr: SocketAddr = loop {
+        let line = rx
+            .recv_timeout(Duration::from_secs(60))
+            .expect("serve printed no listen line");
+        if let Some(rest) = line.split("listening on http://").nth(1) {
+            break rest
+                .split_whitespace()
+                .next()
+                .expect("addr")
+                .parse()
+                .expect("socket addr");
+        }
+    };
+    let (status, health) = http_json(addr, "GET", "/healthz");
+    assert_eq!((status, health["status"].as_str()), (200, Some("ok")));
+    let killed = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .expect("kill");
+    assert!(killed.success());
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let status = loop {
+        if let Some(status) = child.try_wait().expect("wait") {
+            break status;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "serve did not exit after SIGTERM"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(status.success(), "exit status {status}");
+}
+
+// ---------------------------------------------------------------------------------------------
+// The committed OpenAPI document
+
+fn committed_openapi_path() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("openapi/openapi.json")
+}
+
+/// Fails when the handlers' annotations and `openapi/openapi.json` disagree.
+#[test]
+fn committed_openapi_document_matches_the_handlers() {
+    let generated = api::openapi_json();
+    let committed = std::fs::read_to_string(committed_openapi_path()).unwrap_or_default();
+    assert!(
+        generated == committed,
+        "openapi/openapi.json is stale; regenerate it with `cargo run -- openapi --output openapi/openapi.json`"
+    );
+    let doc: Value = serde_json::from_str(&generated).expect("json");
+    for path in [
+        "/clips",
+        "/jobs/{id}/poses",
+        "/jobs/{id}/matches",
+        "/jobs/{id}/metrics",
+        "/jobs/{id}/events",
+    ] {
+        assert!(doc["paths"][path].is_object(), "{path} is documented");
+    }
+}
