@@ -1,4 +1,6 @@
-//! Integration tests, one binary, grouped by area.
+//! Integration tests, one binary, grouped by area (one `mod` per area).
 
-mod store;
 mod api;
+mod cli;
+mod store;
+mod synth;
