@@ -13,7 +13,9 @@
 pub mod estimate;
 pub mod features;
 pub mod image_io;
+pub mod learned;
 pub mod matching;
+pub mod onnx;
 pub mod timings;
 
 use std::fmt;
@@ -55,6 +57,8 @@ pub enum PipelineError {
     CorruptFeatures(String),
     #[error("feature extraction failed: {0}")]
     Extraction(String),
+    #[error(transparent)]
+    Onnx(#[from] onnx::OnnxError),
 }
 
 impl PipelineError {
@@ -236,9 +240,11 @@ fn new_extractor(
     kind: FeatureKind,
     max_keypoints: usize,
 ) -> Result<Box<dyn FeatureExtractor>, PipelineError> {
-    let _ = max_keypoints;
-    Err(PipelineError::ModeUnavailable {
-        mode: format!("features={kind}"),
-        reason: "no feature extractor has landed yet".into(),
-    })
+    match kind {
+        FeatureKind::Learned => Ok(Box::new(learned::LearnedExtractor::new(max_keypoints)?)),
+        FeatureKind::Sift => Err(PipelineError::ModeUnavailable {
+            mode: format!("features={kind}"),
+            reason: "the SIFT extractor has not landed yet".into(),
+        }),
+    }
 }

@@ -1,0 +1,1 @@
+"""dashpose's learned feature extractor: a SuperPoint-style CNN trained on CPU by this package."""
