@@ -77,4 +77,9 @@ def descriptor_loss(desc_a, desc_b, H, kp_a, n_random: int, gen: torch.Generator
 
 
 def detector_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-    return F.cross_entropy(logits, labels)
+    """Cross-entropy, mean over cells with a keypoint plus mean over empty cells: plain CE is
+    dominated by the ~80 % dustbin cells and learned the in-cell position too slowly."""
+    ce = F.cross_entropy(logits, labels, reduction="none")
+    pos = labels < CELL * CELL
+    zero = ce.sum() * 0
+    return (ce[pos].mean() if pos.any() else zero) + (ce[~pos].mean() if (~pos).any() else zero)

@@ -5,9 +5,10 @@ Outputs:
   logits      (B, 65, H/8, W/8)  64 pixel positions of each 8x8 cell plus a "no keypoint" dustbin
   descriptors (B, D,  H/8, W/8)  dense descriptor map, L2-normalised along D
 
-The keypoint head sees the encoder's 1/8 features and the raw 8x8 pixels of its cell (pixel
-unshuffle, as XFeat does), so localisation inside a cell does not have to survive three strided
-convolutions. For export, `ExportWrapper` turns logits into a full-resolution heatmap.
+The keypoint head sees the encoder's 1/8 features, the first (1/2-resolution) stage's features
+of its cell and the raw 8x8 pixels of its cell (pixel unshuffle, as XFeat does), so localisation
+inside a cell does not have to survive three strided convolutions. A first version without the
+1/2-resolution features localised poorly after 500 steps (1 px matching accuracy 0.04). For export, `ExportWrapper` turns logits into a full-resolution heatmap.
 """
 
 import torch
@@ -32,9 +33,8 @@ class Extractor(nn.Module):
         self.widths = tuple(widths)
         self.desc_dim = desc_dim
         # 1/2 resolution via pixel unshuffle (4 channels), then stride-2 stages to 1/8.
+        self.enc_half = nn.Sequential(conv_bn(4, c1), conv_bn(c1, c1))
         self.enc = nn.Sequential(
-            conv_bn(4, c1),
-            conv_bn(c1, c1),
             conv_bn(c1, c2, stride=2),  # 1/4
             conv_bn(c2, c2),
             conv_bn(c2, c3, stride=2),  # 1/8
@@ -42,7 +42,7 @@ class Extractor(nn.Module):
             conv_bn(c3, c4),
         )
         self.det = nn.Sequential(
-            nn.Conv2d(c4 + CELL * CELL, 96, 1),
+            nn.Conv2d(c4 + c1 * (CELL // 2) ** 2 + CELL * CELL, 96, 1),
             nn.ReLU(inplace=True),
             nn.Conv2d(96, 96, 1),
             nn.ReLU(inplace=True),
@@ -55,10 +55,11 @@ class Extractor(nn.Module):
         )
 
     def forward(self, image: torch.Tensor):
-        x = F.pixel_unshuffle(image, 2)
-        feat = self.enc(x)
-        patches = F.pixel_unshuffle(image, CELL)
-        logits = self.det(torch.cat([feat, patches], dim=1))
+        half = self.enc_half(F.pixel_unshuffle(image, 2))
+        feat = self.enc(half)
+        # Fine detail for localisation: the 1/2-resolution features and raw pixels of each cell.
+        fine = [F.pixel_unshuffle(half, CELL // 2), F.pixel_unshuffle(image, CELL)]
+        logits = self.det(torch.cat([feat] + fine, dim=1))
         desc = F.normalize(self.desc(feat), dim=1)
         return logits, desc
 

@@ -1,0 +1,125 @@
+"""Homography benchmark on held-out real frames: the exported ONNX model against OpenCV SIFT.
+
+  python -m extractor.eval --onnx ../models/extractor.onnx --pairs 100      # from training/
+
+Held-out frames: the validation split of data.py (last 20 % of each training video, last 6
+ScanNet images), never KITTI. Each pair: the frame (resized to at most MAX_SIDE) and its warp by
+a random homography of the training distribution (seeded), both clean or both degraded with
+data.degrade at full strength. Per method, with the same keypoint budget:
+  repeatability@3px: keypoints of A whose warp lands in B with a keypoint of B within 3 px;
+  MMA@1/3/5px: mutual-nearest-neighbour descriptor matches whose warped error is below t;
+  correct@3px: number of such matches per pair (mean).
+"""
+
+import argparse
+import json
+
+import cv2
+import numpy as np
+
+from .data import degrade, load_frames, random_homography, warp_points
+from .infer import MIN_SCORE, NMS_RADIUS, mutual_nn
+
+MAX_SIDE = 640
+THRESHOLDS = (1, 3, 5)
+BORDER_PX = 4
+
+
+class OnnxExtractor:
+    def __init__(self, path, max_kp, threads):
+        import onnxruntime as ort
+
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads
+        self.sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+        self.max_kp = max_kp
+
+    def __call__(self, img):
+        h, w = img.shape
+        x = np.pad(img, ((0, (-h) % 8), (0, (-w) % 8)), mode="edge").astype(np.float32)[None, None] / 255.0
+        heat, desc = self.sess.run(None, {"image": x})
+        heat = heat[0, 0, :h, :w]
+        k = 2 * NMS_RADIUS + 1
+        peak = cv2.dilate(heat, np.ones((k, k), np.uint8))
+        keep = (heat >= peak) & (heat > MIN_SCORE)
+        keep[:BORDER_PX], keep[-BORDER_PX:], keep[:, :BORDER_PX], keep[:, -BORDER_PX:] = False, False, False, False
+        ys, xs = np.nonzero(keep)
+        order = np.argsort(-heat[ys, xs])[: self.max_kp]
+        pts = np.stack([xs[order], ys[order]], 1).astype(np.float64)
+        d = desc[0]
+        u = np.clip((pts[:, 0] - 3.5) / 8, 0, d.shape[2] - 1)
+        v = np.clip((pts[:, 1] - 3.5) / 8, 0, d.shape[1] - 1)
+        u0, v0 = np.floor(u).astype(int), np.floor(v).astype(int)
+        u1, v1 = np.minimum(u0 + 1, d.shape[2] - 1), np.minimum(v0 + 1, d.shape[1] - 1)
+        fu, fv = u - u0, v - v0
+        s = (d[:, v0, u0] * (1 - fu) * (1 - fv) + d[:, v0, u1] * fu * (1 - fv)
+             + d[:, v1, u0] * (1 - fu) * fv + d[:, v1, u1] * fu * fv).T
+        return pts, s / np.maximum(np.linalg.norm(s, axis=1, keepdims=True), 1e-9)
+
+
+class SiftExtractor:
+    def __init__(self, max_kp):
+        self.sift = cv2.SIFT_create(nfeatures=max_kp)
+
+    def __call__(self, img):
+        kps, d = self.sift.detectAndCompute(img, None)
+        if d is None:
+            return np.zeros((0, 2)), np.zeros((0, 128))
+        pts = np.array([k.pt for k in kps], np.float64)
+        d = np.sqrt(d / np.maximum(d.sum(1, keepdims=True), 1e-9))  # RootSIFT, unit length
+        return pts, d
+
+
+def score(pts_a, da, pts_b, db, H, shape_b):
+    h, w = shape_b
+    res = {}
+    if len(pts_a) == 0 or len(pts_b) == 0:
+        return {"rep3": 0.0, **{f"mma{t}": 0.0 for t in THRESHOLDS}, "correct3": 0, "matches": 0}
+    wa = warp_points(H, pts_a)
+    inside = (wa[:, 0] >= 0) & (wa[:, 0] < w) & (wa[:, 1] >= 0) & (wa[:, 1] < h)
+    dist = np.linalg.norm(wa[inside, None] - pts_b[None], axis=2)
+    res["rep3"] = float((dist.min(1) < 3).mean()) if inside.any() else 0.0
+    m = mutual_nn(da, db)
+    err = np.linalg.norm(wa[m[:, 0]] - pts_b[m[:, 1]], axis=1)
+    for t in THRESHOLDS:
+        res[f"mma{t}"] = float((err < t).mean()) if len(m) else 0.0
+    res["correct3"] = int((err < 3).sum())
+    res["matches"] = len(m)
+    return res
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--onnx", required=True)
+    ap.add_argument("--frames-dir", default="runs/frames")
+    ap.add_argument("--pairs", type=int, default=100)
+    ap.add_argument("--max-kp", type=int, default=1000)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--seed", type=int, default=2024)
+    args = ap.parse_args()
+    frames = load_frames(args.frames_dir, "val")
+    methods = {"learned": OnnxExtractor(args.onnx, args.max_kp, args.threads), "opencv_sift": SiftExtractor(args.max_kp)}
+    out = {}
+    for variant in ("clean", "degraded"):
+        rng = np.random.default_rng(args.seed)
+        acc = {m: [] for m in methods}
+        for _ in range(args.pairs):
+            img = frames[int(rng.integers(len(frames)))]
+            f = MAX_SIDE / max(img.shape)
+            a = cv2.resize(img, (int(img.shape[1] * f) // 8 * 8, int(img.shape[0] * f) // 8 * 8), interpolation=cv2.INTER_AREA)
+            H = random_homography(rng, *a.shape)
+            b = cv2.warpPerspective(a, H, (a.shape[1], a.shape[0]))
+            if variant == "degraded":
+                a_in, b_in = degrade(rng, a), degrade(rng, b)
+            else:
+                a_in, b_in = a, b
+            for name, ex in methods.items():
+                pa, da = ex(a_in)
+                pb, db = ex(b_in)
+                acc[name].append(score(pa, da, pb, db, H, b.shape))
+        out[variant] = {m: {k: round(float(np.mean([r[k] for r in v])), 4) for k in v[0]} for m, v in acc.items()}
+    print(json.dumps({"pairs": args.pairs, "max_kp": args.max_kp, "seed": args.seed, **out}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
