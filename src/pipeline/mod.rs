@@ -16,6 +16,7 @@ pub mod image_io;
 pub mod learned;
 pub mod matching;
 pub mod onnx;
+pub mod sift;
 pub mod timings;
 
 use std::fmt;
@@ -241,10 +242,13 @@ fn new_extractor(
     max_keypoints: usize,
 ) -> Result<Box<dyn FeatureExtractor>, PipelineError> {
     match kind {
+        FeatureKind::Sift => {
+            let options = sift::SiftOptions {
+                max_keypoints,
+                ..Default::default()
+            };
+            Ok(Box::new(sift::SiftExtractor::new(options)?))
+        }
         FeatureKind::Learned => Ok(Box::new(learned::LearnedExtractor::new(max_keypoints)?)),
-        FeatureKind::Sift => Err(PipelineError::ModeUnavailable {
-            mode: format!("features={kind}"),
-            reason: "the SIFT extractor has not landed yet".into(),
-        }),
     }
 }
