@@ -43,6 +43,11 @@ pub const SPREAD_BLOCK_PX: usize = 64;
 /// strongest remaining detections anywhere.
 pub const SPREAD_SHARE: f32 = 0.5;
 
+/// Refine each keypoint to the vertex of the parabola through its heatmap peak and the two
+/// neighbours, per axis (offset clamped to half a pixel); `training/extractor/eval.py` measures
+/// the effect on held-out frames (`learned_subpixel` vs `learned`).
+pub const SUBPIXEL: bool = true;
+
 const INPUT_NAME_OUTPUTS: [&str; 2] = ["heatmap", "descriptors"];
 
 /// The model this process uses: `$DASHPOSE_EXTRACTOR_MODEL`, else the committed file.
@@ -211,6 +216,16 @@ impl LearnedExtractor {
     }
 }
 
+/// Sub-pixel offset of a peak from its value `c` and its neighbours `lo`, `hi` along one axis.
+fn parabola_offset(lo: f32, c: f32, hi: f32) -> f32 {
+    let den = lo - 2.0 * c + hi;
+    if den < 0.0 {
+        (0.5 * (lo - hi) / den).clamp(-0.5, 0.5)
+    } else {
+        0.0
+    }
+}
+
 /// Bilinear sample of the channel-major map at pixel (x, y), then L2-normalised into `out`.
 fn sample_descriptor(map: &DenseMap<'_>, x: f32, y: f32, out: &mut [f32]) {
     let half = (CELL_PX as f32 - 1.0) / 2.0;
@@ -282,7 +297,6 @@ impl FeatureExtractor for LearnedExtractor {
         };
         let heat = std::mem::take(&mut self.outputs[0].data);
         self.non_maximum_suppression(&heat, pw, width, height);
-        self.outputs[0].data = heat;
         self.select_spread(width, height);
 
         let mut features = Features {
@@ -300,7 +314,15 @@ impl FeatureExtractor for LearnedExtractor {
             .iter()
             .zip(features.descriptors.chunks_exact_mut(dim))
         {
-            let (x, y) = (c.x as f32, c.y as f32);
+            let (mut x, mut y) = (c.x as f32, c.y as f32);
+            if SUBPIXEL {
+                // In bounds: candidates keep BORDER_PX >= 1 from every edge.
+                let at = |dx: isize, dy: isize| {
+                    heat[(c.y as isize + dy) as usize * pw + (c.x as isize + dx) as usize]
+                };
+                x += parabola_offset(at(-1, 0), c.score, at(1, 0));
+                y += parabola_offset(at(0, -1), c.score, at(0, 1));
+            }
             sample_descriptor(&map, x, y, out);
             features.keypoints.push(Keypoint {
                 x,
@@ -310,6 +332,7 @@ impl FeatureExtractor for LearnedExtractor {
                 angle: 0.0,
             });
         }
+        self.outputs[0].data = heat;
         Ok(features)
     }
 }

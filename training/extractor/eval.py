@@ -26,7 +26,8 @@ BORDER_PX = 4
 
 
 class OnnxExtractor:
-    def __init__(self, path, max_kp, threads):
+    def __init__(self, path, max_kp, threads, subpixel=False):
+        self.subpixel = subpixel
         import onnxruntime as ort
 
         so = ort.SessionOptions()
@@ -46,6 +47,8 @@ class OnnxExtractor:
         ys, xs = np.nonzero(keep)
         order = np.argsort(-heat[ys, xs])[: self.max_kp]
         pts = np.stack([xs[order], ys[order]], 1).astype(np.float64)
+        if self.subpixel:
+            pts = refine_subpixel(heat, pts)
         d = desc[0]
         u = np.clip((pts[:, 0] - 3.5) / 8, 0, d.shape[2] - 1)
         v = np.clip((pts[:, 1] - 3.5) / 8, 0, d.shape[1] - 1)
@@ -55,6 +58,20 @@ class OnnxExtractor:
         s = (d[:, v0, u0] * (1 - fu) * (1 - fv) + d[:, v0, u1] * fu * (1 - fv)
              + d[:, v1, u0] * (1 - fu) * fv + d[:, v1, u1] * fu * fv).T
         return pts, s / np.maximum(np.linalg.norm(s, axis=1, keepdims=True), 1e-9)
+
+
+def refine_subpixel(heat, pts):
+    """Per axis, the vertex of the parabola through the peak and its two neighbours (|offset| <= 0.5),
+    as src/pipeline/learned.rs does."""
+    x, y = pts[:, 0].astype(int), pts[:, 1].astype(int)
+    c = heat[y, x]
+    out = pts.copy()
+    for axis, (dx, dy) in enumerate([(1, 0), (0, 1)]):
+        lo, hi = heat[y - dy, x - dx], heat[y + dy, x + dx]
+        den = lo - 2 * c + hi
+        off = np.where(den < 0, 0.5 * (lo - hi) / np.where(den < 0, den, -1), 0.0)
+        out[:, axis] += np.clip(off, -0.5, 0.5)
+    return out
 
 
 class SiftExtractor:
@@ -96,11 +113,16 @@ def main():
     ap.add_argument("--max-kp", type=int, default=1000)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=2024)
+    ap.add_argument("--variants", default="clean,degraded")
     args = ap.parse_args()
     frames = load_frames(args.frames_dir, "val")
-    methods = {"learned": OnnxExtractor(args.onnx, args.max_kp, args.threads), "opencv_sift": SiftExtractor(args.max_kp)}
+    methods = {
+        "learned": OnnxExtractor(args.onnx, args.max_kp, args.threads),
+        "learned_subpixel": OnnxExtractor(args.onnx, args.max_kp, args.threads, subpixel=True),
+        "opencv_sift": SiftExtractor(args.max_kp),
+    }
     out = {}
-    for variant in ("clean", "degraded"):
+    for variant in args.variants.split(","):
         rng = np.random.default_rng(args.seed)
         acc = {m: [] for m in methods}
         for _ in range(args.pairs):
