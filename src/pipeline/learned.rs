@@ -143,9 +143,9 @@ impl LearnedExtractor {
         for y in 0..rows {
             let row = &heat[y * stride..(y + 1) * stride];
             let out = &mut self.row_max[y * stride..(y + 1) * stride];
-            for x in 0..stride {
+            for (x, o) in out.iter_mut().enumerate() {
                 let (lo, hi) = (x.saturating_sub(r), (x + r + 1).min(stride));
-                out[x] = row[lo..hi].iter().copied().fold(f32::MIN, f32::max);
+                *o = row[lo..hi].iter().copied().fold(f32::MIN, f32::max);
             }
         }
         for y in 0..rows {

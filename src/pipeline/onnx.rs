@@ -111,16 +111,22 @@ impl OnnxModel {
             path: path.to_path_buf(),
             reason,
         };
-        let session = Session::builder(env)
-            .map_err(|e| session_error(e.to_string()))?
+        let fail = |e: &dyn std::fmt::Display| session_error(e.to_string());
+        let builder = Session::builder(env).map_err(|e| fail(&e))?;
+        let builder = builder
             .with_optimization_level(GraphOptimizationLevel::Level3)
-            .and_then(|b| b.with_intra_threads(INTRA_OP_THREADS))
-            .and_then(|b| b.with_inter_threads(1))
-            .and_then(|b| b.with_intra_op_spinning(false))
-            .and_then(|b| b.with_inter_op_spinning(false))
-            .map_err(|e| session_error(e.to_string()))?
-            .commit_from_file(path)
-            .map_err(|e| session_error(e.to_string()))?;
+            .map_err(|e| fail(&e))?;
+        let builder = builder
+            .with_intra_threads(INTRA_OP_THREADS)
+            .map_err(|e| fail(&e))?;
+        let builder = builder.with_inter_threads(1).map_err(|e| fail(&e))?;
+        let builder = builder
+            .with_intra_op_spinning(false)
+            .map_err(|e| fail(&e))?;
+        let mut builder = builder
+            .with_inter_op_spinning(false)
+            .map_err(|e| fail(&e))?;
+        let session = builder.commit_from_file(path).map_err(|e| fail(&e))?;
         Ok(Self {
             session,
             path: path.to_path_buf(),

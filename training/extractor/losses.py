@@ -77,9 +77,16 @@ def descriptor_loss(desc_a, desc_b, H, kp_a, n_random: int, gen: torch.Generator
 
 
 def detector_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-    """Cross-entropy, mean over cells with a keypoint plus mean over empty cells: plain CE is
-    dominated by the ~80 % dustbin cells and learned the in-cell position too slowly."""
-    ce = F.cross_entropy(logits, labels, reduction="none")
+    """The 65-way cell softmax, factored: balanced binary CE on "cell has a keypoint"
+    (logsumexp of the 64 position logits against the dustbin) plus 64-way CE on the position
+    within positive cells. Plain 65-way CE is dominated by the ~80 % empty cells."""
     pos = labels < CELL * CELL
-    zero = ce.sum() * 0
-    return (ce[pos].mean() if pos.any() else zero) + (ce[~pos].mean() if (~pos).any() else zero)
+    keypoint_logit = torch.logsumexp(logits[:, : CELL * CELL], 1) - logits[:, CELL * CELL]
+    n_pos = pos.sum().clamp(min=1)
+    n_neg = (~pos).sum().clamp(min=1)
+    weight = torch.where(pos, 0.5 / n_pos, 0.5 / n_neg)
+    l_bin = (F.binary_cross_entropy_with_logits(keypoint_logit, pos.float(), reduction="none") * weight).sum()
+    if not pos.any():
+        return l_bin
+    l_pos = F.cross_entropy(logits[:, : CELL * CELL].permute(0, 2, 3, 1)[pos], labels[pos])
+    return l_bin + l_pos

@@ -5,10 +5,13 @@ Outputs:
   logits      (B, 65, H/8, W/8)  64 pixel positions of each 8x8 cell plus a "no keypoint" dustbin
   descriptors (B, D,  H/8, W/8)  dense descriptor map, L2-normalised along D
 
-The keypoint head sees the encoder's 1/8 features, the first (1/2-resolution) stage's features
-of its cell and the raw 8x8 pixels of its cell (pixel unshuffle, as XFeat does), so localisation
-inside a cell does not have to survive three strided convolutions. A first version without the
-1/2-resolution features localised poorly after 500 steps (1 px matching accuracy 0.04). For export, `ExportWrapper` turns logits into a full-resolution heatmap.
+The 64 in-cell logits are a full-resolution score map, unfolded into cells: a fixed
+Shi-Tomasi response layer (`corner_response`, times a learned gain) plus a learned correction
+from a small convolution on the first (1/2-resolution) stage. The dustbin logit, which decides
+whether a cell has a repeatable keypoint at all, comes from the learned 1/8 features.
+Two earlier heads that predicted the 64 positions with 1x1 convolutions on unshuffled pixels
+and features (XFeat-style) had to learn 64 separate detectors and stayed at chance on the
+in-cell position within the CPU budget (2 % exact after 250 steps). For export, `ExportWrapper` turns logits into a full-resolution heatmap.
 """
 
 import torch
@@ -41,12 +44,19 @@ class Extractor(nn.Module):
             conv_bn(c3, c3),
             conv_bn(c3, c4),
         )
-        self.det = nn.Sequential(
-            nn.Conv2d(c4 + c1 * (CELL // 2) ** 2 + CELL * CELL, 96, 1),
+        # Position logits come from a translation-equivariant score map (a 3x3 conv on the 1/2-res
+        # features, 4 sub-pixels each, shuffled to full resolution), so one corner detector is
+        # shared by all 64 in-cell positions; the dustbin logit comes from the 1/8 context.
+        self.fine = nn.Sequential(
+            nn.Conv2d(c1, 8, 3, padding=1),
             nn.ReLU(inplace=True),
-            nn.Conv2d(96, 96, 1),
+            nn.Conv2d(8, 4, 1),
+        )
+        self.corner_gain = nn.Parameter(torch.ones(()))
+        self.dustbin = nn.Sequential(
+            nn.Conv2d(c4, 64, 1),
             nn.ReLU(inplace=True),
-            nn.Conv2d(96, CELL * CELL + 1, 1),
+            nn.Conv2d(64, 1, 1),
         )
         self.desc = nn.Sequential(
             nn.Conv2d(c4, c4, 1),
@@ -57,11 +67,32 @@ class Extractor(nn.Module):
     def forward(self, image: torch.Tensor):
         half = self.enc_half(F.pixel_unshuffle(image, 2))
         feat = self.enc(half)
-        # Fine detail for localisation: the 1/2-resolution features and raw pixels of each cell.
-        fine = [F.pixel_unshuffle(half, CELL // 2), F.pixel_unshuffle(image, CELL)]
-        logits = self.det(torch.cat([feat] + fine, dim=1))
+        score = F.pixel_shuffle(self.fine(half), 2) + self.corner_gain * corner_response(image)
+        logits = torch.cat([F.pixel_unshuffle(score, CELL), self.dustbin(feat)], dim=1)
         desc = F.normalize(self.desc(feat), dim=1)
         return logits, desc
+
+
+SOBEL_X = torch.tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]]) / 8.0
+# Floor of the log response: flat or saturated areas (min eigenvalue 0) get log(CORNER_EPS).
+CORNER_EPS = 1e-5
+
+
+def corner_response(image: torch.Tensor) -> torch.Tensor:
+    """log of the Shi-Tomasi minimum eigenvalue of the 3x3 structure tensor, (B, 1, H, W).
+
+    A fixed (not learned) layer: from scratch, learning to place a keypoint at the right one of
+    64 in-cell pixels did not converge within the 2-core budget, so the learned score map is a
+    correction added to this classical response (gain learned too).
+    """
+    k = torch.stack([SOBEL_X, SOBEL_X.t()])[:, None].to(image)
+    g = F.conv2d(F.pad(image, (1, 1, 1, 1), mode="replicate"), k)
+    gx, gy = g[:, :1], g[:, 1:]
+    t = F.avg_pool2d(torch.cat([gx * gx, gy * gy, gx * gy], 1), 3, stride=1, padding=1, count_include_pad=False)
+    xx, yy, xy = t[:, :1], t[:, 1:2], t[:, 2:]
+    half_trace = 0.5 * (xx + yy)
+    min_eig = half_trace - torch.sqrt(0.25 * (xx - yy) ** 2 + xy * xy + 1e-12)
+    return torch.log(torch.clamp(min_eig, min=0.0) + CORNER_EPS)
 
 
 def logits_to_heatmap(logits: torch.Tensor) -> torch.Tensor:
