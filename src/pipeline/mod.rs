@@ -14,7 +14,9 @@ pub mod decode;
 pub mod estimate;
 pub mod features;
 pub mod image_io;
+pub mod learned;
 pub mod matching;
+pub mod onnx;
 pub mod sift;
 pub mod timings;
 
@@ -57,6 +59,8 @@ pub enum PipelineError {
     CorruptFeatures(String),
     #[error("feature extraction failed: {0}")]
     Extraction(String),
+    #[error(transparent)]
+    Onnx(#[from] onnx::OnnxError),
 }
 
 impl PipelineError {
@@ -246,9 +250,6 @@ fn new_extractor(
             };
             Ok(Box::new(sift::SiftExtractor::new(options)?))
         }
-        FeatureKind::Learned => Err(PipelineError::ModeUnavailable {
-            mode: format!("features={kind}"),
-            reason: "the learned extractor has not landed yet".into(),
-        }),
+        FeatureKind::Learned => Ok(Box::new(learned::LearnedExtractor::new(max_keypoints)?)),
     }
 }

@@ -3,5 +3,6 @@
 mod api;
 mod cli;
 mod eval;
+mod learned;
 mod store;
 mod synth;
