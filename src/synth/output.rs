@@ -14,6 +14,7 @@ use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use image::{ExtendedColorType, ImageEncoder};
 
 use super::SynthError;
+use crate::dataset;
 use crate::geometry::{Intrinsics, RelativePose};
 
 /// Frame gaps of the pair file (the paper's KITTI protocol).
@@ -54,25 +55,18 @@ pub fn write_file(path: &Path, bytes: &[u8]) -> Result<(), SynthError> {
     f.write_all(bytes).map_err(io_err(path))
 }
 
-fn pose_line(p: &RelativePose) -> String {
-    p.to_row_major_3x4()
-        .iter()
-        .map(|v| fmt_e(*v))
-        .collect::<Vec<_>>()
-        .join(" ")
-}
-
-/// `poses.txt`: camera-to-world per frame.
+/// `poses.txt`: camera-to-world per frame (the dataset module's writer, read back by its reader).
 pub fn poses_text(w_from_c: &[RelativePose]) -> String {
-    w_from_c.iter().fold(String::new(), |mut s, p| {
-        let _ = writeln!(s, "{}", pose_line(p));
-        s
-    })
+    dataset::format_poses(w_from_c)
 }
 
 /// `calib.txt`: `fx fy cx cy width height`.
 pub fn calib_text(k: &Intrinsics, width: usize, height: usize) -> String {
-    format!("{} {} {} {} {width} {height}\n", k.fx, k.fy, k.cx, k.cy)
+    dataset::format_calib(&dataset::Calibration {
+        intrinsics: *k,
+        width: width as u32,
+        height: height as u32,
+    })
 }
 
 pub fn times_text(times: &[f64]) -> String {
@@ -92,16 +86,10 @@ pub fn pairs_text(w_from_c: &[RelativePose], names: &[String]) -> String {
             if j >= w_from_c.len() {
                 break;
             }
-            let t10 = w_from_c[j].inverse().compose(&w_from_c[i]);
-            let _ = writeln!(
-                s,
-                "{} {} {g} {} {:.4} {:.4}",
-                names[i],
-                names[j],
-                pose_line(&t10),
-                t10.rotation.angle().to_degrees(),
-                t10.translation.norm()
-            );
+            let t10 = dataset::relative_pose_b_from_a(&w_from_c[i], &w_from_c[j]);
+            s.push_str(&dataset::format_pair_line(
+                &names[i], &names[j], g as u32, &t10,
+            ));
         }
     }
     s

@@ -13,8 +13,8 @@ use super::compute::Compute;
 use super::TaskError;
 use crate::blobs::{BlobKey, Blobs};
 use crate::domain::spec::{
-    parse_kitti_poses, ClipSpec, MatchRecord, MetricsRecord, PairBatch, PairMetric, PairRecord,
-    PlannedPair, PoseRecord, TrajectoryPoint, CLIP_FILE, GROUND_TRUTH_FILE,
+    ClipSpec, MatchRecord, MetricsRecord, PairBatch, PairMetric, PairRecord, PlannedPair,
+    PoseRecord, TrajectoryPoint, CLIP_FILE, GROUND_TRUTH_FILE,
 };
 use crate::domain::{Clip, JobId, NewTask, PairResult, Task, TaskKind};
 use crate::geometry::{pose_auc, RelativePose};
@@ -74,7 +74,8 @@ fn sampling_of(spec: &ClipSpec) -> Sampling {
 fn ground_truth(blobs: &Blobs, clip: &Clip) -> Result<Vec<RelativePose>, TaskError> {
     let bytes = blobs.read_sync(&BlobKey::clip_file(clip.id, GROUND_TRUTH_FILE))?;
     let text = String::from_utf8_lossy(&bytes);
-    parse_kitti_poses(&text).map_err(|e| TaskError::GroundTruth(e.to_string()))
+    crate::dataset::parse_poses(&text, GROUND_TRUTH_FILE)
+        .map_err(|e| TaskError::GroundTruth(e.to_string()))
 }
 
 /// Decodes the clip, extracts and stores features of every frame, and plans the pair batches.
