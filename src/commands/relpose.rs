@@ -128,14 +128,17 @@ fn parse_intrinsics(s: &str) -> anyhow::Result<Intrinsics> {
     Ok(k)
 }
 
+/// Pixel points of view a and view b, index-aligned.
+type PointLists = (Vec<Point2<f64>>, Vec<Point2<f64>>);
+
 /// Reads `x0 y0 x1 y1` lines; errors name the file, the line and what was expected.
-fn read_matches(path: &Path) -> anyhow::Result<(Vec<Point2<f64>>, Vec<Point2<f64>>)> {
+fn read_matches(path: &Path) -> anyhow::Result<PointLists> {
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("cannot read matches file {}", path.display()))?;
     parse_matches(&text).with_context(|| format!("{}", path.display()))
 }
 
-fn parse_matches(text: &str) -> anyhow::Result<(Vec<Point2<f64>>, Vec<Point2<f64>>)> {
+fn parse_matches(text: &str) -> anyhow::Result<PointLists> {
     let (mut a, mut b) = (Vec::new(), Vec::new());
     for (i, line) in text.lines().enumerate() {
         let line = line.trim();

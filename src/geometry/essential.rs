@@ -16,7 +16,7 @@ const MIN_ESSENTIAL_NORM_SQ: f64 = 1e-24;
 /// The four poses (unit t) with `[t]x R ∝ E`, or `None` for a (numerically) zero or rank-<2 `E`.
 pub fn poses_from_essential(essential: &Matrix3<f64>) -> Option<[RelativePose; 4]> {
     let norm_sq = essential.norm_squared();
-    if !(norm_sq > MIN_ESSENTIAL_NORM_SQ) || !norm_sq.is_finite() {
+    if !norm_sq.is_finite() || norm_sq <= MIN_ESSENTIAL_NORM_SQ {
         return None;
     }
     let e = essential * (2.0 / norm_sq).sqrt();
@@ -26,7 +26,7 @@ pub fn poses_from_essential(essential: &Matrix3<f64>) -> Option<[RelativePose; 4
         .iter()
         .max_by(|a, b| a.norm_squared().total_cmp(&b.norm_squared()))?;
     let t_norm = t.norm();
-    if !(t_norm > 1e-12) {
+    if t_norm.is_nan() || t_norm <= 1e-12 {
         return None;
     }
     let t: Vector3<f64> = t / t_norm;
@@ -48,13 +48,13 @@ fn orthonormalized(m: &Matrix3<f64>) -> Option<Rotation3<f64>> {
     let a = m.row(0).transpose();
     let b = m.row(1).transpose();
     let a_n = a.norm();
-    if !(a_n > 1e-12) {
+    if a_n.is_nan() || a_n <= 1e-12 {
         return None;
     }
     let x = a / a_n;
     let b = b - x * x.dot(&b);
     let b_n = b.norm();
-    if !(b_n > 1e-12) {
+    if b_n.is_nan() || b_n <= 1e-12 {
         return None;
     }
     let y = b / b_n;

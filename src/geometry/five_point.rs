@@ -111,7 +111,7 @@ pub fn essential_five_point(
         else {
             continue;
         };
-        if !(v.z.abs() > MIN_NULL_VECTOR_Z_REL * v.norm()) {
+        if v.z.is_nan() || v.z.abs() <= MIN_NULL_VECTOR_Z_REL * v.norm() {
             continue;
         }
         let (x, y, z) = polish(&m, v.x / v.z, v.y / v.z, z);
@@ -283,7 +283,8 @@ fn null_space(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> Option<[[f64; 9]; 4]> {
                 }
             }
         }
-        if !(best > MIN_PIVOT) {
+        // `best` only grows from 0 by comparisons, so it is never NaN.
+        if best <= MIN_PIVOT {
             return None;
         }
         m.swap(k, pi);
@@ -321,13 +322,14 @@ fn null_space(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> Option<[[f64; 9]; 4]> {
     // basis makes that coincidence as unlikely as for PoseLib's QR-based basis.
     for i in 0..4 {
         for j in 0..i {
-            let d: f64 = (0..9).map(|k| basis[i][k] * basis[j][k]).sum();
-            for k in 0..9 {
-                basis[i][k] -= d * basis[j][k];
+            let bj = basis[j];
+            let d: f64 = basis[i].iter().zip(bj.iter()).map(|(a, b)| a * b).sum();
+            for (a, b) in basis[i].iter_mut().zip(bj.iter()) {
+                *a -= d * b;
             }
         }
         let n = basis[i].iter().map(|v| v * v).sum::<f64>().sqrt();
-        if !(n > MIN_PIVOT) {
+        if n.is_nan() || n <= MIN_PIVOT {
             return None;
         }
         basis[i].iter_mut().for_each(|v| *v /= n);
@@ -421,8 +423,8 @@ fn constraint_matrix(e: &[[Lin; 3]; 3]) -> SMatrix<f64, 10, 20> {
     for i in 0..3 {
         for j in i..3 {
             let mut q = [0.0; 10];
-            for k in 0..3 {
-                let p = mul_ll(&e[i][k], &e[j][k]);
+            for (eik, ejk) in e[i].iter().zip(e[j].iter()) {
+                let p = mul_ll(eik, ejk);
                 for (a, v) in q.iter_mut().zip(p.iter()) {
                     *a += v;
                 }

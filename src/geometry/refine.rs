@@ -115,10 +115,7 @@ fn total_cost(
     let f = data.fundamental(&pose.essential());
     indices
         .iter()
-        .map(|&i| {
-            let (c, d) = data.sampson_terms(&f, i);
-            loss.cost(c * c / d)
-        })
+        .map(|&i| loss.cost(data.sampson_distance_sq_at(&f, i)))
         .sum()
 }
 
@@ -172,7 +169,8 @@ fn normal_equations(
         let fb1 = f[(0, 1)] * ub + f[(1, 1)] * vb + f[(2, 1)];
         let c = ub * fa0 + vb * fa1 + fa2;
         let d = fa0 * fa0 + fa1 * fa1 + fb0 * fb0 + fb1 * fb1;
-        if !(d > 0.0) {
+        // Also skips NaN.
+        if d.is_nan() || d <= 0.0 {
             continue;
         }
         let s = 1.0 / d.sqrt();

@@ -123,19 +123,13 @@ impl Correspondences {
         super::sampson::sampson_distances_sq(&f, &self.ua, &self.va, &self.ub, &self.vb, out);
     }
 
-    /// Numerator root `x_bᵀ F x_a` and denominator of the squared Sampson distance of `i`.
+    /// Squared Sampson distance (px²) of correspondence `i` under the fundamental matrix `f`
+    /// (NaN or ∞ at an epipole, like [`Self::sampson_distances_sq`]).
     #[inline]
-    pub(crate) fn sampson_terms(&self, f: &Matrix3<f64>, i: usize) -> (f64, f64) {
+    pub fn sampson_distance_sq_at(&self, f: &Matrix3<f64>, i: usize) -> f64 {
         let (ua, va, ub, vb) = self.pixel(i);
-        let fa0 = f[(0, 0)] * ua + f[(0, 1)] * va + f[(0, 2)];
-        let fa1 = f[(1, 0)] * ua + f[(1, 1)] * va + f[(1, 2)];
-        let fa2 = f[(2, 0)] * ua + f[(2, 1)] * va + f[(2, 2)];
-        let fb0 = f[(0, 0)] * ub + f[(1, 0)] * vb + f[(2, 0)];
-        let fb1 = f[(0, 1)] * ub + f[(1, 1)] * vb + f[(2, 1)];
-        (
-            ub * fa0 + vb * fa1 + fa2,
-            fa0 * fa0 + fa1 * fa1 + fb0 * fb0 + fb1 * fb1,
-        )
+        let (num, den) = super::sampson::sampson_terms(f, ua, va, ub, vb);
+        num / den
     }
 }
 
@@ -226,10 +220,9 @@ impl Estimator for RelativePoseEstimator<'_> {
                 match self.sample {
                     MinimalSample::FivePoint => models.push(model),
                     MinimalSample::SixPoint => {
-                        let (num, den) = self
+                        let d2 = self
                             .data
-                            .sampson_terms(&self.data.fundamental(e), sample[5]);
-                        let d2 = num * num / den;
+                            .sampson_distance_sq_at(&self.data.fundamental(e), sample[5]);
                         if d2 < best_sixth || models.is_empty() {
                             best_sixth = d2;
                             models.clear();
@@ -289,7 +282,7 @@ impl Estimator for RelativePoseEstimator<'_> {
             self.data
                 .sampson_distances_sq(&candidate.essential, &mut self.lo_residuals);
             let new_cost = truncated_cost(&self.lo_residuals, threshold_sq);
-            if !(new_cost < cost) {
+            if new_cost.is_nan() || new_cost >= cost {
                 break;
             }
             *model = candidate;

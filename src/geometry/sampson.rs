@@ -41,7 +41,7 @@ pub fn sampson_distance(f: &Matrix3<f64>, pa: &Point2<f64>, pb: &Point2<f64>) ->
 
 /// Numerator `(x_b^T F x_a)²` and denominator of the squared Sampson distance.
 #[inline(always)]
-fn sampson_terms(f: &Matrix3<f64>, ua: f64, va: f64, ub: f64, vb: f64) -> (f64, f64) {
+pub(crate) fn sampson_terms(f: &Matrix3<f64>, ua: f64, va: f64, ub: f64, vb: f64) -> (f64, f64) {
     // F x_a
     let fa0 = f[(0, 0)] * ua + f[(0, 1)] * va + f[(0, 2)];
     let fa1 = f[(1, 0)] * ua + f[(1, 1)] * va + f[(1, 2)];

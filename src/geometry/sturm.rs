@@ -97,8 +97,8 @@ impl SturmSequence {
         };
         s.polys[0] = *p;
         s.degs[0] = deg;
-        for i in 1..=deg {
-            s.polys[1][i - 1] = i as f64 * p[i];
+        for (i, c) in p.iter().enumerate().take(deg + 1).skip(1) {
+            s.polys[1][i - 1] = i as f64 * c;
         }
         s.degs[1] = deg - 1;
         normalize_leading(&mut s.polys[1], deg - 1);

@@ -100,12 +100,12 @@ impl RansacOptions {
     /// Checks the values a caller could get wrong; the driver relies on them.
     pub fn validate(&self) -> Result<(), crate::geometry::GeometryError> {
         use crate::geometry::GeometryError::InvalidOptions;
-        if !(self.threshold_px.is_finite() && self.threshold_px > 0.0) {
+        if !self.threshold_px.is_finite() || self.threshold_px <= 0.0 {
             return Err(InvalidOptions {
                 reason: "threshold_px must be finite and positive",
             });
         }
-        if !(self.confidence > 0.0 && self.confidence < 1.0) {
+        if self.confidence.is_nan() || self.confidence <= 0.0 || self.confidence >= 1.0 {
             return Err(InvalidOptions {
                 reason: "confidence must lie strictly between 0 and 1",
             });
