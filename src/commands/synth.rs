@@ -121,32 +121,6 @@ fn parse_size(s: &str) -> Result<(usize, usize), String> {
     Ok((w, h))
 }
 
-fn read_calib(path: &PathBuf) -> anyhow::Result<(crate::geometry::Intrinsics, usize, usize)> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let v: Vec<f64> = text
-        .split_whitespace()
-        .map(|t| t.parse::<f64>())
-        .collect::<Result<_, _>>()
-        .with_context(|| format!("{}: not numbers", path.display()))?;
-    anyhow::ensure!(
-        v.len() == 6,
-        "{}: expected `fx fy cx cy width height`, got {} numbers",
-        path.display(),
-        v.len()
-    );
-    anyhow::ensure!(
-        v[4] >= 1.0 && v[5] >= 1.0 && v[4].fract() == 0.0 && v[5].fract() == 0.0,
-        "{}: width and height must be positive integers",
-        path.display()
-    );
-    Ok((
-        crate::geometry::Intrinsics::new(v[0], v[1], v[2], v[3]),
-        v[4] as usize,
-        v[5] as usize,
-    ))
-}
-
 /// Builds the generator config from the flags.
 pub fn config_from_args(a: &Flags) -> anyhow::Result<SynthConfig> {
     anyhow::ensure!(
@@ -159,10 +133,10 @@ pub fn config_from_args(a: &Flags) -> anyhow::Result<SynthConfig> {
         c = c.with_size(w, h);
     }
     if let Some(path) = &a.calib {
-        let (k, w, h) = read_calib(path)?;
-        c.intrinsics = k;
-        c.width = w;
-        c.height = h;
+        let calib = crate::dataset::read_calib(path)?;
+        c.intrinsics = calib.intrinsics;
+        c.width = calib.width as usize;
+        c.height = calib.height as usize;
     }
     c.frames = a.frames;
     c.trajectory = a.trajectory.clone();

@@ -45,17 +45,8 @@ use trajectory::{pose_at, Track};
 /// Errors of the generator, each naming what was wrong.
 #[derive(Debug, thiserror::Error)]
 pub enum SynthError {
-    #[error("cannot read trajectory {path}: {source}")]
-    TrajectoryRead {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("trajectory {path}, line {line}: {reason}")]
-    TrajectoryParse {
-        path: PathBuf,
-        line: usize,
-        reason: String,
-    },
+    #[error("trajectory: {0}")]
+    Trajectory(#[from] crate::dataset::DatasetError),
     #[error("trajectory {path} has {available} poses: start frame {start} and every {every_nth}th frame leave none")]
     TrajectoryEmpty {
         path: PathBuf,
@@ -280,41 +271,6 @@ impl SynthConfig {
     }
 }
 
-/// Reads a KITTI `poses.txt` (12 numbers per line, camera-to-world).
-pub fn read_kitti_poses(path: &Path) -> Result<Vec<RelativePose>, SynthError> {
-    let text = std::fs::read_to_string(path).map_err(|source| SynthError::TrajectoryRead {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let mut poses = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        if line.trim().is_empty() {
-            continue;
-        }
-        let parse_err = |reason: String| SynthError::TrajectoryParse {
-            path: path.to_path_buf(),
-            line: i + 1,
-            reason,
-        };
-        let vals: Vec<f64> = line
-            .split_whitespace()
-            .map(|t| {
-                t.parse::<f64>()
-                    .map_err(|e| parse_err(format!("`{t}`: {e}")))
-            })
-            .collect::<Result<_, _>>()?;
-        let arr: [f64; 12] = vals
-            .as_slice()
-            .try_into()
-            .map_err(|_| parse_err(format!("{} numbers, expected 12", vals.len())))?;
-        if arr.iter().any(|v| !v.is_finite()) {
-            return Err(parse_err("non-finite number".into()));
-        }
-        poses.push(RelativePose::from_row_major_3x4(&arr));
-    }
-    Ok(poses)
-}
-
 /// One rendered, degraded frame.
 #[derive(Debug, Clone)]
 pub struct RenderedFrame {
@@ -373,7 +329,7 @@ impl Sequence {
         config.validate()?;
         let cars: Vec<RelativePose> = match &config.trajectory {
             Some(path) => {
-                let all = read_kitti_poses(path)?;
+                let all = crate::dataset::read_poses(path)?;
                 let picked: Vec<RelativePose> = all
                     .iter()
                     .skip(config.start_frame)
@@ -631,7 +587,7 @@ impl Sequence {
             output::times_text(&self.times).as_bytes(),
         )?;
         output::write_file(
-            &out.join(output::PAIRS_FILE),
+            &out.join(crate::dataset::DEFAULT_PAIRS_FILE),
             output::pairs_text(&self.w_from_cam, &names).as_bytes(),
         )?;
         let meta = Meta {

@@ -1,8 +1,8 @@
 //! Writers for a sequence folder in the layout of `../shared/data/kitti_odom_06_f000-050`:
 //! `images/`, `depth/`, `dynamic/`, `poses.txt`, `calib.txt`, `times.txt`, `pairs_gap5-13.txt`,
 //! `meta.json`, and the optional ffmpeg video. The text formats follow `../shared/data/README.md`
-//! (numbers like KITTI's `%e`). These writers are private to `synth` until `crate::dataset` has
-//! its own; then they delegate there so there is one writer per format.
+//! The text formats are `crate::dataset`'s writers (one writer per format); this module adds the
+//! image encodings, the pair enumeration and `times.txt`.
 
 use std::fmt::Write as _;
 use std::io::Write as _;
@@ -14,12 +14,11 @@ use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use image::{ExtendedColorType, ImageEncoder};
 
 use super::SynthError;
+use crate::dataset;
 use crate::geometry::{Intrinsics, RelativePose};
 
 /// Frame gaps of the pair file (the paper's KITTI protocol).
 pub const PAIR_GAPS: std::ops::RangeInclusive<usize> = 5..=13;
-/// Name of the pair file.
-pub const PAIRS_FILE: &str = "pairs_gap5-13.txt";
 /// Depth PNG unit: millimetres; values that do not fit (farther than ~65.5 m) are written as 0.
 pub const DEPTH_UNITS_PER_M: f64 = 1000.0;
 
@@ -27,21 +26,6 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> SynthError + '_ {
     move |source| SynthError::Write {
         path: path.to_path_buf(),
         source,
-    }
-}
-
-/// `%e`-style number: 7 significant digits, exponent with sign and two digits.
-pub fn fmt_e(x: f64) -> String {
-    let s = format!("{x:.6e}");
-    match s.split_once('e') {
-        Some((m, e)) => {
-            let (sign, digits) = match e.strip_prefix('-') {
-                Some(d) => ('-', d),
-                None => ('+', e),
-            };
-            format!("{m}e{sign}{digits:0>2}")
-        }
-        None => s,
     }
 }
 
@@ -54,30 +38,24 @@ pub fn write_file(path: &Path, bytes: &[u8]) -> Result<(), SynthError> {
     f.write_all(bytes).map_err(io_err(path))
 }
 
-fn pose_line(p: &RelativePose) -> String {
-    p.to_row_major_3x4()
-        .iter()
-        .map(|v| fmt_e(*v))
-        .collect::<Vec<_>>()
-        .join(" ")
-}
-
 /// `poses.txt`: camera-to-world per frame.
 pub fn poses_text(w_from_c: &[RelativePose]) -> String {
-    w_from_c.iter().fold(String::new(), |mut s, p| {
-        let _ = writeln!(s, "{}", pose_line(p));
-        s
-    })
+    dataset::format_poses(w_from_c)
 }
 
 /// `calib.txt`: `fx fy cx cy width height`.
 pub fn calib_text(k: &Intrinsics, width: usize, height: usize) -> String {
-    format!("{} {} {} {} {width} {height}\n", k.fx, k.fy, k.cx, k.cy)
+    dataset::format_calib(&dataset::Calibration {
+        intrinsics: *k,
+        width: width as u32,
+        height: height as u32,
+    })
 }
 
+/// `times.txt`: one timestamp (s) per line.
 pub fn times_text(times: &[f64]) -> String {
     times.iter().fold(String::new(), |mut s, t| {
-        let _ = writeln!(s, "{}", fmt_e(*t));
+        let _ = writeln!(s, "{t:.9e}");
         s
     })
 }
@@ -92,16 +70,10 @@ pub fn pairs_text(w_from_c: &[RelativePose], names: &[String]) -> String {
             if j >= w_from_c.len() {
                 break;
             }
-            let t10 = w_from_c[j].inverse().compose(&w_from_c[i]);
-            let _ = writeln!(
-                s,
-                "{} {} {g} {} {:.4} {:.4}",
-                names[i],
-                names[j],
-                pose_line(&t10),
-                t10.rotation.angle().to_degrees(),
-                t10.translation.norm()
-            );
+            let b_from_a = dataset::relative_pose_b_from_a(&w_from_c[i], &w_from_c[j]);
+            s.push_str(&dataset::format_pair_line(
+                &names[i], &names[j], g as u32, &b_from_a,
+            ));
         }
     }
     s
@@ -201,14 +173,6 @@ pub fn encode_video(dir: &Path, ext: &str, fps: f64, video: &Path) -> Result<(),
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn fmt_e_matches_kitti_style() {
-        assert_eq!(fmt_e(0.9999877), "9.999877e-01");
-        assert_eq!(fmt_e(-5.962575), "-5.962575e+00");
-        assert_eq!(fmt_e(0.0), "0.000000e+00");
-        assert_eq!(fmt_e(1234.5), "1.234500e+03");
-    }
 
     #[test]
     fn depth_out_of_range_is_zero() {

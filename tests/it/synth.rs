@@ -3,8 +3,9 @@
 
 use std::path::Path;
 
+use dashpose::dataset::read_poses;
 use dashpose::geometry::{Intrinsics, RelativePose};
-use dashpose::synth::{read_kitti_poses, Marker, Preset, Sequence, SynthConfig};
+use dashpose::synth::{Marker, Preset, Sequence, SynthConfig};
 use nalgebra::{Point2, Vector3};
 
 fn small(seed: u64, w: usize, h: usize) -> SynthConfig {
@@ -108,7 +109,7 @@ fn landmarks_reproject_with_depth_and_gt_pose_to_where_they_are_rendered() {
     let markers = cfg.markers.clone();
     let k = cfg.intrinsics;
     let seq = write(cfg, dir.path());
-    let poses = read_kitti_poses(&dir.path().join("poses.txt")).expect("poses parse");
+    let poses = read_poses(&dir.path().join("poses.txt")).expect("poses parse");
     let (a, b) = (0usize, 8usize);
     let (img_a, w, h) = read_gray8(&dir.path().join(format!("images/{a:06}.png")));
     let (img_b, _, _) = read_gray8(&dir.path().join(format!("images/{b:06}.png")));
@@ -358,7 +359,7 @@ fn written_folder_parses_like_the_shared_kitti_folder() {
     cfg.scene.leading_vehicle_prob = 1.0;
     let seq = write(cfg, dir.path());
     let n = 16;
-    let poses = read_kitti_poses(&dir.path().join("poses.txt")).expect("poses parse");
+    let poses = read_poses(&dir.path().join("poses.txt")).expect("poses parse");
     assert_eq!(poses.len(), n);
     assert!(
         poses[0].translation.norm() < 1e-12 && poses[0].rotation.angle() < 1e-9,
