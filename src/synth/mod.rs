@@ -271,11 +271,6 @@ impl SynthConfig {
     }
 }
 
-/// Reads a KITTI `poses.txt` (12 numbers per line, camera-to-world).
-pub fn read_kitti_poses(path: &Path) -> Result<Vec<RelativePose>, SynthError> {
-    Ok(crate::dataset::read_poses(path)?)
-}
-
 /// One rendered, degraded frame.
 #[derive(Debug, Clone)]
 pub struct RenderedFrame {
@@ -334,7 +329,7 @@ impl Sequence {
         config.validate()?;
         let cars: Vec<RelativePose> = match &config.trajectory {
             Some(path) => {
-                let all = read_kitti_poses(path)?;
+                let all = crate::dataset::read_poses(path)?;
                 let picked: Vec<RelativePose> = all
                     .iter()
                     .skip(config.start_frame)
@@ -592,7 +587,7 @@ impl Sequence {
             output::times_text(&self.times).as_bytes(),
         )?;
         output::write_file(
-            &out.join(output::PAIRS_FILE),
+            &out.join(crate::dataset::DEFAULT_PAIRS_FILE),
             output::pairs_text(&self.w_from_cam, &names).as_bytes(),
         )?;
         let meta = Meta {

@@ -1,8 +1,8 @@
 //! Writers for a sequence folder in the layout of `../shared/data/kitti_odom_06_f000-050`:
 //! `images/`, `depth/`, `dynamic/`, `poses.txt`, `calib.txt`, `times.txt`, `pairs_gap5-13.txt`,
 //! `meta.json`, and the optional ffmpeg video. The text formats follow `../shared/data/README.md`
-//! (numbers like KITTI's `%e`). These writers are private to `synth` until `crate::dataset` has
-//! its own; then they delegate there so there is one writer per format.
+//! The text formats are `crate::dataset`'s writers (one writer per format); this module adds the
+//! image encodings, the pair enumeration and `times.txt`.
 
 use std::fmt::Write as _;
 use std::io::Write as _;
@@ -19,8 +19,6 @@ use crate::geometry::{Intrinsics, RelativePose};
 
 /// Frame gaps of the pair file (the paper's KITTI protocol).
 pub const PAIR_GAPS: std::ops::RangeInclusive<usize> = 5..=13;
-/// Name of the pair file.
-pub const PAIRS_FILE: &str = "pairs_gap5-13.txt";
 /// Depth PNG unit: millimetres; values that do not fit (farther than ~65.5 m) are written as 0.
 pub const DEPTH_UNITS_PER_M: f64 = 1000.0;
 
@@ -28,21 +26,6 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> SynthError + '_ {
     move |source| SynthError::Write {
         path: path.to_path_buf(),
         source,
-    }
-}
-
-/// `%e`-style number: 7 significant digits, exponent with sign and two digits.
-pub fn fmt_e(x: f64) -> String {
-    let s = format!("{x:.6e}");
-    match s.split_once('e') {
-        Some((m, e)) => {
-            let (sign, digits) = match e.strip_prefix('-') {
-                Some(d) => ('-', d),
-                None => ('+', e),
-            };
-            format!("{m}e{sign}{digits:0>2}")
-        }
-        None => s,
     }
 }
 
@@ -55,7 +38,7 @@ pub fn write_file(path: &Path, bytes: &[u8]) -> Result<(), SynthError> {
     f.write_all(bytes).map_err(io_err(path))
 }
 
-/// `poses.txt`: camera-to-world per frame (the dataset module's writer, read back by its reader).
+/// `poses.txt`: camera-to-world per frame.
 pub fn poses_text(w_from_c: &[RelativePose]) -> String {
     dataset::format_poses(w_from_c)
 }
@@ -69,9 +52,10 @@ pub fn calib_text(k: &Intrinsics, width: usize, height: usize) -> String {
     })
 }
 
+/// `times.txt`: one timestamp (s) per line.
 pub fn times_text(times: &[f64]) -> String {
     times.iter().fold(String::new(), |mut s, t| {
-        let _ = writeln!(s, "{}", fmt_e(*t));
+        let _ = writeln!(s, "{t:.9e}");
         s
     })
 }
@@ -86,9 +70,9 @@ pub fn pairs_text(w_from_c: &[RelativePose], names: &[String]) -> String {
             if j >= w_from_c.len() {
                 break;
             }
-            let t10 = dataset::relative_pose_b_from_a(&w_from_c[i], &w_from_c[j]);
+            let b_from_a = dataset::relative_pose_b_from_a(&w_from_c[i], &w_from_c[j]);
             s.push_str(&dataset::format_pair_line(
-                &names[i], &names[j], g as u32, &t10,
+                &names[i], &names[j], g as u32, &b_from_a,
             ));
         }
     }
@@ -189,14 +173,6 @@ pub fn encode_video(dir: &Path, ext: &str, fps: f64, video: &Path) -> Result<(),
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn fmt_e_matches_kitti_style() {
-        assert_eq!(fmt_e(0.9999877), "9.999877e-01");
-        assert_eq!(fmt_e(-5.962575), "-5.962575e+00");
-        assert_eq!(fmt_e(0.0), "0.000000e+00");
-        assert_eq!(fmt_e(1234.5), "1.234500e+03");
-    }
 
     #[test]
     fn depth_out_of_range_is_zero() {
