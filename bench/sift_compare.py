@@ -30,6 +30,7 @@ VARIANTS = {
     "default": [],
     "no-upsample": ["--no-upsample"],
     "no-spread": ["--spread-cell-px", "0"],
+    "spread-32": ["--spread-cell-px", "32"],
     "plain-sift": ["--plain-sift"],
     "opencv-like": ["--plain-sift", "--spread-cell-px", "0"],
 }
@@ -266,6 +267,12 @@ def main():
     a = ap.parse_args()
     a.variants = a.variants.split(",")
     a.pose_variants = a.pose_variants.split(",")
+    for name in a.variants + a.pose_variants:
+        # "spread-N": the default with an N px spread grid.
+        if name.startswith("spread-") and name not in VARIANTS:
+            VARIANTS[name] = ["--spread-cell-px", name.split("-", 1)[1]]
+        if name not in VARIANTS:
+            sys.exit(f"unknown variant {name}: one of {', '.join(VARIANTS)} or spread-N")
     if not os.access(DUMP, os.X_OK):
         sys.exit(f"{DUMP} missing: cargo build --release --example sift_dump")
     kitti = os.path.join(a.data, "kitti_odom_06_f000-050")

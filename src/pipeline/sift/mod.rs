@@ -40,8 +40,11 @@ pub const DEFAULT_LAYERS: usize = 3;
 pub const DEFAULT_CONTRAST_THRESHOLD: f32 = 0.04;
 /// Largest principal-curvature ratio kept (Lowe's r = 10).
 pub const DEFAULT_EDGE_THRESHOLD: f32 = 10.0;
-/// Grid cell of the spatial spread, frame pixels; 0 = strongest-first like OpenCV.
-pub const DEFAULT_SPREAD_CELL_PX: u32 = 32;
+/// Grid cell of the spatial spread, frame pixels; 0 = strongest-first like OpenCV. Off by
+/// default: on homographies of the tuning video with a binding budget (300 keypoints) every grid
+/// tried lowered repeatability (32 px: 0.656, 96: 0.688, 160: 0.694 against 0.728 without); at
+/// the default budget KITTI frames (~3200 keypoints) never reach it.
+pub const DEFAULT_SPREAD_CELL_PX: u32 = 0;
 /// Rows of one detection work item.
 const DETECT_ROWS_PER_TASK: usize = 32;
 
