@@ -1,5 +1,8 @@
 //! Integration tests, one binary, grouped by area (one `mod` per area).
 
+mod api;
 mod cli;
+mod eval;
+mod learned;
 mod store;
 mod synth;
