@@ -18,9 +18,7 @@ use super::metadata::{validate_metadata, ClipMetadata};
 use super::views::CreatedView;
 use super::AppState;
 use crate::blobs::{BlobKey, Blobs, TempBlob};
-use crate::domain::spec::{
-    parse_kitti_poses, ClipSource, SamplingSpec, CLIP_FILE, GROUND_TRUTH_FILE,
-};
+use crate::domain::spec::{ClipSource, SamplingSpec, CLIP_FILE, GROUND_TRUTH_FILE};
 use crate::domain::ClipId;
 use crate::pipeline::decode::{inspect_archive, sniff_format, ClipFormat};
 use crate::queue::DEFAULT_MAX_ATTEMPTS;
@@ -217,8 +215,8 @@ pub async fn create_clip(
             }
             let text = std::str::from_utf8(bytes)
                 .map_err(|_| ApiError::invalid("ground_truth", "is not UTF-8 text"))?;
-            let poses =
-                parse_kitti_poses(text).map_err(|e| ApiError::invalid("ground_truth", e))?;
+            let poses = crate::dataset::parse_poses(text, "ground_truth")
+                .map_err(|e| ApiError::new(ErrorCode::InvalidField, e.to_string()))?;
             valid.spec.ground_truth = true;
             Some(poses.len())
         }

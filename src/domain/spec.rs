@@ -252,47 +252,6 @@ pub struct MetricsRecord {
     pub per_pair: Vec<PairMetric>,
 }
 
-/// A ground-truth file that is not KITTI `poses.txt`.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("line {line}: {why}")]
-pub struct GroundTruthError {
-    pub line: usize,
-    pub why: String,
-}
-
-/// Parses KITTI `poses.txt`: one line per frame, 12 numbers = row-major 3x4 camera-to-world
-/// `[R|t]` (`T_w_k`). Blank lines are not allowed in the middle (they would shift frames); a
-/// trailing newline is fine. (A private reader until `crate::dataset` has one to share.)
-pub fn parse_kitti_poses(text: &str) -> Result<Vec<RelativePose>, GroundTruthError> {
-    let text = text.trim_end();
-    if text.is_empty() {
-        return Err(GroundTruthError {
-            line: 1,
-            why: "the file is empty".into(),
-        });
-    }
-    text.lines()
-        .enumerate()
-        .map(|(k, line)| {
-            let err = |why: String| GroundTruthError { line: k + 1, why };
-            let values: Vec<f64> = line
-                .split_whitespace()
-                .map(|v| {
-                    v.parse::<f64>()
-                        .map_err(|_| err(format!("`{v}` is not a number")))
-                })
-                .collect::<Result<_, _>>()?;
-            let values: [f64; 12] = values
-                .try_into()
-                .map_err(|v: Vec<f64>| err(format!("{} numbers, expected 12", v.len())))?;
-            if values.iter().any(|v| !v.is_finite()) {
-                return Err(err("non-finite number".into()));
-            }
-            Ok(RelativePose::from_row_major_3x4(&values))
-        })
-        .collect()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -329,16 +288,6 @@ mod tests {
             }
         );
         assert!(err.to_string().contains("pairs[1]"));
-    }
-
-    #[test]
-    fn kitti_poses_parse_and_bad_lines_are_named() {
-        let text = "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1 0 0 0 0 1 1.5\n";
-        let poses = parse_kitti_poses(text).unwrap();
-        assert_eq!(poses.len(), 2);
-        assert_eq!(poses[1].translation.z, 1.5);
-        let err = parse_kitti_poses("1 0 0 0 0 1 0 0 0 0 1 0\n1 2 3\n").unwrap_err();
-        assert_eq!(err.line, 2);
     }
 
     #[test]

@@ -13,8 +13,8 @@ use super::compute::Compute;
 use super::TaskError;
 use crate::blobs::{BlobKey, Blobs};
 use crate::domain::spec::{
-    parse_kitti_poses, ClipSpec, MatchRecord, MetricsRecord, PairBatch, PairMetric, PairRecord,
-    PlannedPair, PoseRecord, TrajectoryPoint, CLIP_FILE, GROUND_TRUTH_FILE,
+    ClipSpec, MatchRecord, MetricsRecord, PairBatch, PairMetric, PairRecord, PlannedPair,
+    PoseRecord, TrajectoryPoint, CLIP_FILE, GROUND_TRUTH_FILE,
 };
 use crate::domain::{Clip, JobId, NewTask, PairResult, Task, TaskKind};
 use crate::geometry::{pose_auc, RelativePose};
@@ -74,7 +74,8 @@ fn sampling_of(spec: &ClipSpec) -> Sampling {
 fn ground_truth(blobs: &Blobs, clip: &Clip) -> Result<Vec<RelativePose>, TaskError> {
     let bytes = blobs.read_sync(&BlobKey::clip_file(clip.id, GROUND_TRUTH_FILE))?;
     let text = String::from_utf8_lossy(&bytes);
-    parse_kitti_poses(&text).map_err(|e| TaskError::GroundTruth(e.to_string()))
+    crate::dataset::parse_poses(&text, GROUND_TRUTH_FILE)
+        .map_err(|e| TaskError::GroundTruth(e.to_string()))
 }
 
 /// Decodes the clip, extracts and stores features of every frame, and plans the pair batches.
@@ -465,8 +466,8 @@ mod tests {
         let chain = chain_trajectory(5, &pairs);
         assert_eq!(chain.keys().copied().collect::<Vec<_>>(), vec![0, 1, 2]);
         let expected = step(0.1).compose(&step(0.1));
-        // Two f64 compositions: exact to rounding.
-        assert!(chain[&2].error_against(&expected).max_deg() < 1e-9);
+        // Exact to rounding, but acos near 1 resolves only ~1e-6 degrees (as in geometry's tests).
+        assert!(chain[&2].error_against(&expected).max_deg() < 1e-5);
     }
 
     #[test]
@@ -480,6 +481,6 @@ mod tests {
             step(0.2).inverse(),
         )];
         let chain = chain_trajectory(2, &pairs);
-        assert!(chain[&1].error_against(&step(0.2)).max_deg() < 1e-9);
+        assert!(chain[&1].error_against(&step(0.2)).max_deg() < 1e-5);
     }
 }

@@ -803,7 +803,7 @@ async fn bad_uploads_are_4xx_naming_the_field_and_store_nothing(backend: Backend
                 ("ground_truth", None, b"1 2 3\n".to_vec()),
             ],
             StatusCode::BAD_REQUEST,
-            "ground_truth: line 1: 3 numbers",
+            "ground_truth:1: 3 fields",
         ),
         (
             "unknown part",
@@ -1351,4 +1351,116 @@ fn committed_openapi_document_matches_the_handlers() {
     ] {
         assert!(doc["paths"][path].is_object(), "{path} is documented");
     }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Real pipeline on a synthetic clip
+
+/// A short synthetic drive (KITTI camera at a third of its resolution, no degradation) through
+/// the real pipeline (SIFT + RANSAC) in the service: the served per-pair errors and AUC equal
+/// those of the same pipeline run directly on the same frames and pairs (both are seeded, and
+/// PNG is lossless, so the two runs see identical inputs).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn synthetic_clip_served_auc_equals_the_pipeline_run_directly() {
+    use dashpose::pipeline::Pipeline;
+    use dashpose::synth::{Preset, Sequence, SynthConfig};
+
+    const SYNTH_FRAMES: usize = 6;
+    let mut config = SynthConfig::new(Preset::Kitti, 11).with_size(414, 126);
+    config.frames = Some(SYNTH_FRAMES);
+    config.supersample = false;
+    let k = config.intrinsics;
+    let sequence = Sequence::new(config).expect("synthetic sequence");
+    let (w, h) = (sequence.view().width as u32, sequence.view().height as u32);
+    let frames: Vec<GrayImage> = (0..sequence.len())
+        .map(|i| GrayImage::from_raw(w, h, sequence.render(i).image).expect("frame size"))
+        .collect();
+    let entries: Vec<(String, Vec<u8>)> = frames
+        .iter()
+        .enumerate()
+        .map(|(i, img)| {
+            let mut out = std::io::Cursor::new(Vec::new());
+            img.write_to(&mut out, image::ImageFormat::Png)
+                .expect("png");
+            (format!("{i:06}.png"), out.into_inner())
+        })
+        .collect();
+    let poses: String = sequence
+        .poses()
+        .iter()
+        .map(|p| {
+            p.to_row_major_3x4()
+                .iter()
+                .map(|x| format!("{x:.12e}"))
+                .collect::<Vec<_>>()
+                .join(" ")
+                + "\n"
+        })
+        .collect();
+    let meta = json!({"intrinsics": {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy},
+                      "pairs": {"min_gap": 1, "max_gap": 2}});
+
+    let svc = Svc::start(
+        Backend::Sqlite,
+        Some(pipeline_factory(PipelineConfig::default())),
+    )
+    .await
+    .expect("sqlite");
+    let (status, _, body) = svc
+        .upload(
+            &[
+                ("metadata", None, serde_json::to_vec(&meta).expect("json")),
+                ("frames", None, zip_of(&entries)),
+                ("ground_truth", None, poses.into_bytes()),
+            ],
+            None,
+        )
+        .await;
+    assert_eq!(status, StatusCode::ACCEPTED, "{body}");
+    let job = body["job_id"].as_str().expect("job").to_string();
+    let view = svc.wait_final(&job).await;
+    assert_eq!(view["status"], "succeeded", "{view}");
+    let (status, metrics) = svc.get(&format!("/jobs/{job}/metrics")).await;
+    assert_eq!(status, StatusCode::OK, "{metrics}");
+
+    // The same pipeline, directly.
+    let mut pipeline = Pipeline::new(PipelineConfig::default()).expect("pipeline");
+    let features: Vec<_> = frames
+        .iter()
+        .map(|f| pipeline.extract(f).expect("features").0)
+        .collect();
+    let gt = sequence.poses();
+    let pairs: Vec<(usize, usize)> = (0..SYNTH_FRAMES)
+        .flat_map(|i| (1..=2).map(move |g| (i, i + g)))
+        .filter(|&(_, j)| j < SYNTH_FRAMES)
+        .collect();
+    let mut errors = Vec::new();
+    for (n, &(i, j)) in pairs.iter().enumerate() {
+        let estimate = pipeline.estimate_pair(&features[i], &features[j], &k, &k);
+        let truth = gt[j].inverse().compose(&gt[i]);
+        let error = estimate.pose.map(|p| p.error_against(&truth).max_deg());
+        errors.push(error.unwrap_or(f64::INFINITY));
+        let served = &metrics["per_pair"][n];
+        assert_eq!(served["frames"], json!([i, j]));
+        match error {
+            // Served poses went through a quaternion and JSON: equal to ~1e-9 degrees.
+            Some(e) => assert!(
+                approx(&served["error_deg"], e, 1e-6),
+                "pair {i}-{j}: direct {e}, served {served}"
+            ),
+            None => assert!(
+                served["error_deg"].is_null(),
+                "pair {i}-{j} failed directly: {served}"
+            ),
+        }
+    }
+    let auc = dashpose::geometry::pose_auc(&errors, &[5.0, 10.0, 20.0]);
+    for (name, value) in ["auc5", "auc10", "auc20"].iter().zip(auc) {
+        assert!(
+            approx(&metrics[*name], value, 1e-6),
+            "{name}: direct {value}, served {metrics}"
+        );
+    }
+    eprintln!("synthetic clip, SIFT + RANSAC via the service: {metrics}");
+    svc.stop().await;
 }
