@@ -2,5 +2,7 @@
 
 mod api;
 mod cli;
+mod eval;
+mod learned;
 mod store;
 mod synth;
