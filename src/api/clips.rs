@@ -215,8 +215,8 @@ pub async fn create_clip(
             }
             let text = std::str::from_utf8(bytes)
                 .map_err(|_| ApiError::invalid("ground_truth", "is not UTF-8 text"))?;
-            let poses = crate::dataset::parse_poses(text, "poses.txt")
-                .map_err(|e| ApiError::invalid("ground_truth", e))?;
+            let poses = crate::dataset::parse_poses(text, "ground_truth")
+                .map_err(|e| ApiError::new(ErrorCode::InvalidField, e.to_string()))?;
             valid.spec.ground_truth = true;
             Some(poses.len())
         }

@@ -466,8 +466,8 @@ mod tests {
         let chain = chain_trajectory(5, &pairs);
         assert_eq!(chain.keys().copied().collect::<Vec<_>>(), vec![0, 1, 2]);
         let expected = step(0.1).compose(&step(0.1));
-        // Two f64 compositions: exact to rounding.
-        assert!(chain[&2].error_against(&expected).max_deg() < 1e-9);
+        // Exact to rounding, but acos near 1 resolves only ~1e-6 degrees (as in geometry's tests).
+        assert!(chain[&2].error_against(&expected).max_deg() < 1e-5);
     }
 
     #[test]
@@ -481,6 +481,6 @@ mod tests {
             step(0.2).inverse(),
         )];
         let chain = chain_trajectory(2, &pairs);
-        assert!(chain[&1].error_against(&step(0.2)).max_deg() < 1e-9);
+        assert!(chain[&1].error_against(&step(0.2)).max_deg() < 1e-5);
     }
 }
