@@ -13,8 +13,9 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use nalgebra::Point2;
 
+use super::parse::parse_intrinsics;
 use crate::geometry::{
-    estimate_relative_pose, Intrinsics, MinimalSample, RansacOptions, DEFAULT_MAX_ITERATIONS,
+    estimate_relative_pose, MinimalSample, RansacOptions, DEFAULT_MAX_ITERATIONS,
     DEFAULT_THRESHOLD_PX,
 };
 
@@ -53,9 +54,10 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
-    let k_a = parse_intrinsics(&args.intrinsics).context("--intrinsics")?;
+    let k_a =
+        parse_intrinsics(&args.intrinsics).map_err(|e| anyhow::anyhow!("--intrinsics: {e}"))?;
     let k_b = match &args.intrinsics_b {
-        Some(s) => parse_intrinsics(s).context("--intrinsics-b")?,
+        Some(s) => parse_intrinsics(s).map_err(|e| anyhow::anyhow!("--intrinsics-b: {e}"))?,
         None => k_a,
     };
     let (points_a, points_b) = read_matches(&args.matches)?;
@@ -107,27 +109,6 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-fn parse_intrinsics(s: &str) -> anyhow::Result<Intrinsics> {
-    let values: Vec<&str> = s.split(',').map(str::trim).collect();
-    if values.len() != 4 {
-        bail!(
-            "expected `fx,fy,cx,cy` (4 comma-separated numbers), got {} in `{s}`",
-            values.len()
-        );
-    }
-    let mut v = [0.0; 4];
-    for (slot, text) in v.iter_mut().zip(&values) {
-        *slot = text
-            .parse()
-            .with_context(|| format!("`{text}` in `{s}` is not a number"))?;
-    }
-    let k = Intrinsics::new(v[0], v[1], v[2], v[3]);
-    if !k.is_valid() {
-        bail!("`{s}`: focal lengths must be positive and all values finite");
-    }
-    Ok(k)
-}
-
 /// Pixel points of view a and view b, index-aligned.
 type PointLists = (Vec<Point2<f64>>, Vec<Point2<f64>>);
 
@@ -173,6 +154,7 @@ fn parse_matches(text: &str) -> anyhow::Result<PointLists> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::Intrinsics;
 
     #[test]
     fn parses_lines_and_skips_comments() {

@@ -473,7 +473,7 @@ both!(
     idempotency_key_answers_the_first_clip_and_job,
     cancel_then_retry_resumes_the_job,
     a_panicking_task_fails_its_job_and_the_thread_serves_on,
-    real_pipeline_job_ends_final_with_a_recorded_reason,
+    real_pipeline_job_succeeds_with_every_pair_served,
 );
 
 fn approx(a: &Value, b: f64, tol: f64) -> bool {
@@ -1072,7 +1072,7 @@ async fn a_panicking_task_fails_its_job_and_the_thread_serves_on(backend: Backen
     svc.stop().await;
 }
 
-async fn real_pipeline_job_ends_final_with_a_recorded_reason(backend: Backend) {
+async fn real_pipeline_job_succeeds_with_every_pair_served(backend: Backend) {
     let Some(svc) = Svc::start(backend, Some(pipeline_factory(PipelineConfig::default()))).await
     else {
         return;
@@ -1089,24 +1089,16 @@ async fn real_pipeline_job_ends_final_with_a_recorded_reason(backend: Backend) {
     let job = body["job_id"].as_str().expect("job").to_string();
     let view = svc.wait_final(&job).await;
     let (_, poses) = svc.get(&format!("/jobs/{job}/poses")).await;
-    match view["status"].as_str() {
-        // Today: no feature extractor has landed, so prepare fails and says so.
-        Some("failed") => {
-            let error = view["error"].as_str().unwrap_or_default();
-            assert!(!error.is_empty() && view["stage"] == "prepare", "{view}");
-        }
-        // Once it has: every planned pair is served, each with a pose or a reason.
-        Some("succeeded") => {
-            let pairs = poses["pairs"].as_array().expect("pairs");
-            assert_eq!(pairs.len(), 2);
-            for pair in pairs {
-                assert!(
-                    pair["status"] == "ok" || pair["failure"].is_string(),
-                    "{pair}"
-                );
-            }
-        }
-        other => panic!("unexpected final status {other:?}: {view}"),
+    // SIFT has landed: the job succeeds and every planned pair is served, each with a pose or
+    // the reason it has none (these tiny frames may be too plain for some pairs).
+    assert_eq!(view["status"], "succeeded", "{view}");
+    let pairs = poses["pairs"].as_array().expect("pairs");
+    assert_eq!(pairs.len(), 2);
+    for pair in pairs {
+        assert!(
+            pair["status"] == "ok" || pair["failure"].is_string(),
+            "{pair}"
+        );
     }
     svc.stop().await;
 }
