@@ -993,14 +993,9 @@ async fn workers_crashing_mid_task_still_finish_the_job_with_each_pair_once(ctx:
     concurrent_workers(ctx, 4, 0.2).await;
 }
 
-async fn postgres_notify_wakes_a_waiting_worker(ctx: Ctx) {
-    if ctx.store.backend_name() != "postgres" {
-        return; // SQLite has no cross-process wake-ups; its workers poll.
-    }
-    let waiter = ctx.another_store().await;
-    let queue = queue_on(&waiter, "waiter");
-    // Warm the listener up so the enqueue below is not sent before it LISTENs.
-    waiter.wait_for_work(Duration::from_millis(200)).await;
+/// Claims with `claim_or_wait` (20 s timeout) while `enqueue` creates a job 100 ms later, and
+/// asserts the waiter got it long before the timeout, i.e. it was woken.
+async fn assert_waiter_is_woken(queue: Queue, ctx: &Ctx, by: &str) {
     let started = std::time::Instant::now();
     let wait = tokio::spawn(async move {
         // Wake-ups are hints (another schema's test may notify too): claim until one lands.
@@ -1012,12 +1007,23 @@ async fn postgres_notify_wakes_a_waiting_worker(ctx: Ctx) {
         None
     });
     tokio::time::sleep(Duration::from_millis(100)).await;
-    create_job(&ctx, 3).await; // from another "process"
+    create_job(ctx, 3).await;
     let (_, waited) = wait.await.unwrap().expect("the waiter claims the new task");
     assert!(
         waited < Duration::from_secs(10),
-        "woken by NOTIFY, not by the timeout: {waited:?}"
+        "woken by {by}, not by the timeout: {waited:?}"
     );
+}
+
+async fn postgres_notify_wakes_a_waiting_worker(ctx: Ctx) {
+    if ctx.store.backend_name() != "postgres" {
+        return; // SQLite has no cross-process wake-ups; its workers poll.
+    }
+    let waiter = ctx.another_store().await;
+    let queue = queue_on(&waiter, "waiter");
+    // Warm the listener up so the enqueue below is not sent before it LISTENs.
+    waiter.wait_for_work(Duration::from_millis(200)).await;
+    assert_waiter_is_woken(queue, &ctx, "NOTIFY from another process").await;
 }
 
 async fn orphan_sweep_removes_only_unreferenced_old_blobs(ctx: Ctx) {
@@ -1076,23 +1082,8 @@ async fn orphan_sweep_removes_only_unreferenced_old_blobs(ctx: Ctx) {
 }
 
 async fn local_enqueue_wakes_a_waiter_in_the_same_process(ctx: Ctx) {
-    let queue = ctx.queue("waiter");
-    let started = std::time::Instant::now();
-    let wait = tokio::spawn(async move {
-        while started.elapsed() < Duration::from_secs(20) {
-            if let Some(claimed) = queue.claim_or_wait(Duration::from_secs(20)).await.unwrap() {
-                return Some((claimed, started.elapsed()));
-            }
-        }
-        None
-    });
-    tokio::time::sleep(Duration::from_millis(100)).await;
-    create_job(&ctx, 3).await; // the same store handle: a clone shares the wake-up
-    let (_, waited) = wait.await.unwrap().expect("the waiter claims the new task");
-    assert!(
-        waited < Duration::from_secs(10),
-        "woken by the enqueue: {waited:?}"
-    );
+    // The same store handle: clones share the in-process wake-up.
+    assert_waiter_is_woken(ctx.queue("waiter"), &ctx, "the local enqueue").await;
 }
 
 async fn heartbeat_helper_reports_a_lost_lease(ctx: Ctx) {
