@@ -7,4 +7,6 @@ scripts/provision.sh
 source scripts/postgres.sh
 cargo fmt --check
 cargo clippy --all-targets --quiet -- -D warnings
-cargo test --all-targets
+# Benches (criterion's test mode) and examples first, so the suite's own summary closes the run.
+cargo test --benches --examples --quiet
+cargo test --lib --bins --tests
