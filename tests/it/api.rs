@@ -36,7 +36,6 @@ use dashpose::pipeline::{
 use dashpose::store::{Store, StoreOptions};
 use dashpose::worker::{pipeline_factory, Compute, ComputeFactory, WorkerConfig, WorkerPool};
 
-const POSTGRES_URL_VAR: &str = "DASHPOSE_TEST_POSTGRES_URL";
 /// Longest a test waits for a job to reach a final state: the stand-in computes in microseconds,
 /// so this only bounds a hang.
 const JOB_DEADLINE: Duration = Duration::from_secs(60);
@@ -308,23 +307,7 @@ enum Backend {
 async fn database_url(backend: Backend, dir: &Path) -> Option<String> {
     match backend {
         Backend::Sqlite => Some(format!("sqlite://{}", dir.join("dashpose.db").display())),
-        Backend::Postgres => {
-            let Ok(base) = std::env::var(POSTGRES_URL_VAR) else {
-                eprintln!("skipping the Postgres half: {POSTGRES_URL_VAR} is not set (source scripts/postgres.sh)");
-                return None;
-            };
-            let schema = format!("api_{}", uuid::Uuid::new_v4().simple());
-            let admin = sqlx::PgPool::connect(&base)
-                .await
-                .expect("connect to test Postgres");
-            sqlx::query(&format!("CREATE SCHEMA {schema}"))
-                .execute(&admin)
-                .await
-                .expect("schema");
-            admin.close().await;
-            let sep = if base.contains('?') { '&' } else { '?' };
-            Some(format!("{base}{sep}options[search_path]={schema}"))
-        }
+        Backend::Postgres => crate::support::postgres_schema_url("api").await,
     }
 }
 

@@ -5,4 +5,5 @@ mod cli;
 mod eval;
 mod learned;
 mod store;
+mod support;
 mod synth;

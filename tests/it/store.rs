@@ -22,7 +22,6 @@ use dashpose::store::{
     StoreOptions,
 };
 
-const POSTGRES_URL_VAR: &str = "DASHPOSE_TEST_POSTGRES_URL";
 /// The lease the tests claim with; the manual clock is moved past it to expire one.
 const LEASE: Duration = Duration::from_secs(30);
 const START: UnixMillis = UnixMillis(1_800_000_000_000);
@@ -43,24 +42,8 @@ impl Ctx {
     }
 
     async fn postgres() -> Option<Ctx> {
-        let Ok(base) = std::env::var(POSTGRES_URL_VAR) else {
-            eprintln!(
-                "skipping the Postgres half: {POSTGRES_URL_VAR} is not set \
-                 (run `source scripts/postgres.sh` first)"
-            );
-            return None;
-        };
-        let schema = format!("t_{}", uuid::Uuid::new_v4().simple());
-        let admin = sqlx::PgPool::connect(&base)
-            .await
-            .expect("connect to test Postgres");
-        sqlx::query(&format!("CREATE SCHEMA {schema}"))
-            .execute(&admin)
-            .await
-            .expect("schema");
-        admin.close().await;
-        let sep = if base.contains('?') { '&' } else { '?' };
-        Some(Ctx::open(format!("{base}{sep}options[search_path]={schema}"), None).await)
+        let url = crate::support::postgres_schema_url("t").await?;
+        Some(Ctx::open(url, None).await)
     }
 
     async fn open(url: String, dir: Option<tempfile::TempDir>) -> Ctx {
