@@ -13,6 +13,8 @@ pub mod blobs;
 pub mod commands;
 /// Service configuration: one clap struct per service command, validated once.
 pub mod config;
+/// Back-office pages (jobs, job, pair; SVG plots, match pictures) on the API's router and loaders.
+pub mod dashboard;
 /// Readers and writers for the on-disk sequence formats (KITTI poses/calib, pair files).
 pub mod dataset;
 /// Plain data types shared by the pipeline, the store and the API; no IO.

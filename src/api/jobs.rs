@@ -17,7 +17,7 @@ use super::error::{ApiError, ErrorBody, ErrorCode};
 use super::views::*;
 use super::AppState;
 use crate::domain::spec::{MatchRecord, MetricsRecord, PairRecord, TrajectoryPoint};
-use crate::domain::{ClipId, Job, JobId};
+use crate::domain::{ClipId, Job, JobId, PairResult};
 use crate::store::JobFilter;
 
 /// Default page size of `GET /jobs`.
@@ -29,7 +29,8 @@ fn job_id(id: &str) -> Result<JobId, ApiError> {
     id.parse().map_err(|e| ApiError::invalid("job id", e))
 }
 
-async fn load_job(state: &AppState, id: &str) -> Result<Job, ApiError> {
+/// The job named by a path segment, or the API's 404. The dashboard loads jobs through this too.
+pub(crate) async fn load_job(state: &AppState, id: &str) -> Result<Job, ApiError> {
     let id = job_id(id)?;
     state
         .store
@@ -38,7 +39,7 @@ async fn load_job(state: &AppState, id: &str) -> Result<Job, ApiError> {
         .ok_or_else(|| ApiError::not_found("job", id))
 }
 
-async fn job_view(state: &AppState, job: &Job) -> Result<JobView, ApiError> {
+pub(crate) async fn job_view(state: &AppState, job: &Job) -> Result<JobView, ApiError> {
     let tasks = if job.timings.is_some() {
         Vec::new()
     } else {
@@ -47,7 +48,7 @@ async fn job_view(state: &AppState, job: &Job) -> Result<JobView, ApiError> {
     Ok(JobView::new(job, &tasks))
 }
 
-fn decode<T: serde::de::DeserializeOwned>(
+pub(crate) fn decode<T: serde::de::DeserializeOwned>(
     what: &str,
     v: &serde_json::Value,
 ) -> Result<T, ApiError> {
@@ -74,6 +75,23 @@ pub async fn list_jobs(
     State(state): State<AppState>,
     Query(q): Query<JobListQuery>,
 ) -> Result<Json<JobPage>, ApiError> {
+    let (jobs, next_cursor) = list_job_rows(&state, q).await?;
+    let mut views = Vec::with_capacity(jobs.len());
+    for job in &jobs {
+        views.push(job_view(&state, job).await?);
+    }
+    Ok(Json(JobPage {
+        jobs: views,
+        next_cursor,
+    }))
+}
+
+/// Validates the filters of `q` and reads one page of jobs and the cursor of the next page
+/// (shared by `GET /jobs` and the dashboard's jobs list).
+pub(crate) async fn list_job_rows(
+    state: &AppState,
+    q: JobListQuery,
+) -> Result<(Vec<Job>, Option<String>), ApiError> {
     let limit = q.limit.unwrap_or(DEFAULT_PAGE);
     if limit == 0 || limit > crate::store::MAX_PAGE {
         return Err(ApiError::invalid(
@@ -95,14 +113,7 @@ pub async fn list_jobs(
     let next_cursor = (jobs.len() as u32 == limit)
         .then(|| jobs.last().map(|j| j.id.to_string()))
         .flatten();
-    let mut views = Vec::with_capacity(jobs.len());
-    for job in &jobs {
-        views.push(job_view(&state, job).await?);
-    }
-    Ok(Json(JobPage {
-        jobs: views,
-        next_cursor,
-    }))
+    Ok((jobs, next_cursor))
 }
 
 /// Status, stage, progress, timings and error of a job.
@@ -124,6 +135,11 @@ pub async fn get_job_poses(
     Path(id): Path<String>,
 ) -> Result<Json<PosesView>, ApiError> {
     let job = load_job(&state, &id).await?;
+    Ok(Json(poses_view(&state, &job).await?))
+}
+
+/// Pairs and trajectory of a job as `/poses` serves them (the dashboard's job page reads them too).
+pub(crate) async fn poses_view(state: &AppState, job: &Job) -> Result<PosesView, ApiError> {
     let rows = state.store.pair_results(job.id).await?;
     let mut pairs = Vec::with_capacity(rows.len());
     for row in &rows {
@@ -137,12 +153,12 @@ pub async fn get_job_poses(
             .collect(),
         None => Vec::new(),
     };
-    Ok(Json(PosesView {
+    Ok(PosesView {
         job_id: job.id.as_uuid(),
         status: job.status.to_string(),
         pairs,
         trajectory,
-    }))
+    })
 }
 
 #[derive(Debug, Deserialize, IntoParams)]
@@ -162,16 +178,27 @@ pub async fn get_job_matches(
     Query(q): Query<MatchesQuery>,
 ) -> Result<Json<MatchesView>, ApiError> {
     let job = load_job(&state, &id).await?;
+    let (row, matches) = pair_matches(&state, &job, q.pair).await?;
+    Ok(Json(MatchesView::new(&row, matches)))
+}
+
+/// The stored result row of pair `pair` of `job` and its decoded matches, or a 404 naming which
+/// is missing (shared by `/matches` and the dashboard's match picture).
+pub(crate) async fn pair_matches(
+    state: &AppState,
+    job: &Job,
+    pair: u32,
+) -> Result<(PairResult, MatchRecord), ApiError> {
     let row = state
         .store
-        .pair_result(job.id, q.pair)
+        .pair_result(job.id, pair)
         .await?
-        .ok_or_else(|| ApiError::not_found("pair", format!("{} of job {}", q.pair, job.id)))?;
+        .ok_or_else(|| ApiError::not_found("pair", format!("{pair} of job {}", job.id)))?;
     let matches = match &row.matches {
         Some(m) => decode::<MatchRecord>("matches", m)?,
-        None => return Err(ApiError::not_found("matches of pair", q.pair)),
+        None => return Err(ApiError::not_found("matches of pair", pair)),
     };
-    Ok(Json(MatchesView::new(&row, matches)))
+    Ok((row, matches))
 }
 
 /// AUC@5/10/20 and per-pair errors against the uploaded ground truth.
@@ -184,8 +211,8 @@ pub async fn get_job_metrics(
     Path(id): Path<String>,
 ) -> Result<Json<MetricsView>, ApiError> {
     let job = load_job(&state, &id).await?;
-    match &job.metrics {
-        Some(m) => Ok(Json(decode::<MetricsRecord>("metrics", m)?.into())),
+    match metrics_view(&job)? {
+        Some(m) => Ok(Json(m)),
         None if !job.status.is_final() => Err(ApiError::new(
             ErrorCode::NotReady,
             format!(
@@ -201,6 +228,14 @@ pub async fn get_job_metrics(
             ),
         )),
     }
+}
+
+/// The job's metrics against ground truth, `None` when it has none (yet).
+pub(crate) fn metrics_view(job: &Job) -> Result<Option<MetricsView>, ApiError> {
+    job.metrics
+        .as_ref()
+        .map(|m| decode::<MetricsRecord>("metrics", m).map(Into::into))
+        .transpose()
 }
 
 /// Server-sent events: a `progress` event (a job object) whenever the job changes, then `end`.

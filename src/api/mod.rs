@@ -60,7 +60,7 @@ impl AppState {
     paths(
         clips::create_clip, jobs::get_clip, jobs::list_jobs, jobs::get_job, jobs::get_job_poses,
         jobs::get_job_matches, jobs::get_job_metrics, jobs::get_job_events, jobs::cancel_job,
-        jobs::retry_job, ops::healthz, ops::readyz, ops::metrics,
+        jobs::retry_job, crate::dashboard::get_pair_matches_png, ops::healthz, ops::readyz, ops::metrics,
     ),
     components(schemas(error::ErrorCode, metadata::ClipMetadata)),
     tags(
@@ -107,6 +107,7 @@ pub fn router(state: AppState) -> Router {
         .route("/metrics", get(ops::metrics))
         .route("/openapi.json", get(ops::openapi_json))
         .route("/docs", get(ops::docs))
+        .merge(crate::dashboard::routes())
         .fallback(ops::not_found)
         .method_not_allowed_fallback(ops::method_not_allowed)
         .layer(axum::middleware::from_fn_with_state(

@@ -63,7 +63,8 @@ pub fn clip_spec(clip: &Clip) -> Result<ClipSpec, TaskError> {
         .map_err(|e| TaskError::BadPayload(format!("clip {} spec: {e}", clip.id)))
 }
 
-fn sampling_of(spec: &ClipSpec) -> Sampling {
+/// The decoder's sampling for a clip spec (the dashboard decodes frames exactly as prepare does).
+pub fn sampling_of(spec: &ClipSpec) -> Sampling {
     match spec.sampling {
         crate::domain::spec::SamplingSpec::All => Sampling::All,
         crate::domain::spec::SamplingSpec::EveryNth(n) => Sampling::EveryNth(n),
