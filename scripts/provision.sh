@@ -1,12 +1,15 @@
 #!/usr/bin/env bash
 # Installs what dashpose needs at run and test time on a fresh Debian machine of this kind:
-# ffmpeg (video decoding) and the PostgreSQL 15 server binaries (scale-out store, tests).
+# ffmpeg (video decoding), the PostgreSQL 15 server binaries (scale-out store, tests), and
+# Debian's Chromium with its chromedriver (the dashboard's browser tests).
 # Idempotent: installs only what is missing. Rust comes with the machine.
 set -euo pipefail
 need=()
 command -v ffmpeg >/dev/null 2>&1 || need+=(ffmpeg)
 [ -x /usr/lib/postgresql/15/bin/initdb ] || need+=(postgresql-15)
 python3 -m pip --version >/dev/null 2>&1 || need+=(python3-pip)  # fetches the ONNX Runtime wheel
+command -v chromium >/dev/null 2>&1 || need+=(chromium)
+command -v chromedriver >/dev/null 2>&1 || need+=(chromium-driver)
 if [ ${#need[@]} -gt 0 ]; then
   echo "provision: installing ${need[*]}" >&2
   export DEBIAN_FRONTEND=noninteractive

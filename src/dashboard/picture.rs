@@ -139,7 +139,7 @@ fn keep_frames(
                 .map_err(|source| PictureError::Frame { frame: k, source })?;
             blobs.put_sync(
                 &BlobKey::frame(clip.id, k as u32, FRAME_EXT),
-                &png_bytes_gray(&image)?,
+                &png_bytes(&image)?,
             )?;
         }
         Ok(())
@@ -148,14 +148,14 @@ fn keep_frames(
     result
 }
 
-fn png_bytes_gray(image: &GrayImage) -> Result<Vec<u8>, image::ImageError> {
-    let mut out = std::io::Cursor::new(Vec::new());
-    image.write_to(&mut out, image::ImageFormat::Png)?;
-    Ok(out.into_inner())
-}
-
-/// Encodes a drawn picture.
-pub fn png_bytes(image: &RgbImage) -> Result<Vec<u8>, image::ImageError> {
+/// Encodes a frame or a drawn picture as PNG.
+pub fn png_bytes<P>(
+    image: &image::ImageBuffer<P, Vec<P::Subpixel>>,
+) -> Result<Vec<u8>, image::ImageError>
+where
+    P: image::PixelWithColorType,
+    [P::Subpixel]: image::EncodableLayout,
+{
     let mut out = std::io::Cursor::new(Vec::new());
     image.write_to(&mut out, image::ImageFormat::Png)?;
     Ok(out.into_inner())

@@ -36,6 +36,8 @@ use dashpose::pipeline::{
 use dashpose::store::{Store, StoreOptions};
 use dashpose::worker::{pipeline_factory, Compute, ComputeFactory, WorkerConfig, WorkerPool};
 
+use crate::support::{multipart, zip_of, Part, SyntheticClip};
+
 /// Longest a test waits for a job to reach a final state: the stand-in computes in microseconds,
 /// so this only bounds a hang.
 const JOB_DEADLINE: Duration = Duration::from_secs(60);
@@ -102,16 +104,6 @@ fn png_bytes(k: u32) -> Vec<u8> {
     out.into_inner()
 }
 
-fn zip_of(entries: &[(String, Vec<u8>)]) -> Vec<u8> {
-    let mut zip = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
-    for (name, data) in entries {
-        zip.start_file(name.as_str(), zip::write::SimpleFileOptions::default())
-            .expect("zip entry");
-        zip.write_all(data).expect("zip write");
-    }
-    zip.finish().expect("zip").into_inner()
-}
-
 /// Frames named out of order on purpose: the service must sort by name.
 fn frames_zip(frames: u32) -> Vec<u8> {
     let mut entries: Vec<_> = (0..frames)
@@ -171,33 +163,6 @@ fn frames_mp4(frames: u32, dir: &Path) -> Vec<u8> {
         .expect("run ffmpeg");
     assert!(status.success(), "ffmpeg could not encode the fixture");
     std::fs::read(out).expect("mp4")
-}
-
-/// One multipart part: name, optional file name, bytes.
-type Part<'a> = (&'a str, Option<&'a str>, Vec<u8>);
-
-fn multipart(parts: &[Part<'_>]) -> (String, Vec<u8>) {
-    let boundary = "dashpose-test-boundary-7d1e";
-    let mut body = Vec::new();
-    for (name, file, data) in parts {
-        body.extend_from_slice(format!("--{boundary}\r\n").as_bytes());
-        match file {
-            Some(f) => body.extend_from_slice(
-                format!(
-                    "Content-Disposition: form-data; name=\"{name}\"; filename=\"{f}\"\r\n\
-                     Content-Type: application/octet-stream\r\n\r\n"
-                )
-                .as_bytes(),
-            ),
-            None => body.extend_from_slice(
-                format!("Content-Disposition: form-data; name=\"{name}\"\r\n\r\n").as_bytes(),
-            ),
-        }
-        body.extend_from_slice(data);
-        body.extend_from_slice(b"\r\n");
-    }
-    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
-    (format!("multipart/form-data; boundary={boundary}"), body)
 }
 
 fn metadata(extra: Value) -> Vec<u8> {
@@ -1338,40 +1303,9 @@ fn committed_openapi_document_matches_the_handlers() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn synthetic_clip_served_auc_equals_the_pipeline_run_directly() {
     use dashpose::pipeline::Pipeline;
-    use dashpose::synth::{Preset, Sequence, SynthConfig};
-
     const SYNTH_FRAMES: usize = 6;
-    let mut config = SynthConfig::new(Preset::Kitti, 11).with_size(414, 126);
-    config.frames = Some(SYNTH_FRAMES);
-    config.supersample = false;
-    let k = config.intrinsics;
-    let sequence = Sequence::new(config).expect("synthetic sequence");
-    let (w, h) = (sequence.view().width as u32, sequence.view().height as u32);
-    let frames: Vec<GrayImage> = (0..sequence.len())
-        .map(|i| GrayImage::from_raw(w, h, sequence.render(i).image).expect("frame size"))
-        .collect();
-    let entries: Vec<(String, Vec<u8>)> = frames
-        .iter()
-        .enumerate()
-        .map(|(i, img)| {
-            let mut out = std::io::Cursor::new(Vec::new());
-            img.write_to(&mut out, image::ImageFormat::Png)
-                .expect("png");
-            (format!("{i:06}.png"), out.into_inner())
-        })
-        .collect();
-    let poses: String = sequence
-        .poses()
-        .iter()
-        .map(|p| {
-            p.to_row_major_3x4()
-                .iter()
-                .map(|x| format!("{x:.12e}"))
-                .collect::<Vec<_>>()
-                .join(" ")
-                + "\n"
-        })
-        .collect();
+    let clip = SyntheticClip::new(SYNTH_FRAMES, 11);
+    let (frames, k) = (&clip.frames, clip.intrinsics);
     let meta = json!({"intrinsics": {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy},
                       "pairs": {"min_gap": 1, "max_gap": 2}});
 
@@ -1385,8 +1319,8 @@ async fn synthetic_clip_served_auc_equals_the_pipeline_run_directly() {
         .upload(
             &[
                 ("metadata", None, serde_json::to_vec(&meta).expect("json")),
-                ("frames", None, zip_of(&entries)),
-                ("ground_truth", None, poses.into_bytes()),
+                ("frames", None, clip.zip.clone()),
+                ("ground_truth", None, clip.poses_txt.clone().into_bytes()),
             ],
             None,
         )
@@ -1404,7 +1338,7 @@ async fn synthetic_clip_served_auc_equals_the_pipeline_run_directly() {
         .iter()
         .map(|f| pipeline.extract(f).expect("features").0)
         .collect();
-    let gt = sequence.poses();
+    let gt = &clip.poses;
     let pairs: Vec<(usize, usize)> = (0..SYNTH_FRAMES)
         .flat_map(|i| (1..=2).map(move |g| (i, i + g)))
         .filter(|&(_, j)| j < SYNTH_FRAMES)

@@ -25,3 +25,99 @@ pub async fn postgres_schema_url(prefix: &str) -> Option<String> {
     let sep = if base.contains('?') { '&' } else { '?' };
     Some(format!("{base}{sep}options[search_path]={schema}"))
 }
+
+/// One multipart part: name, optional file name, bytes.
+pub type Part<'a> = (&'a str, Option<&'a str>, Vec<u8>);
+
+/// A `multipart/form-data` body: `(content type with its boundary, body)`.
+pub fn multipart(parts: &[Part<'_>]) -> (String, Vec<u8>) {
+    let boundary = "dashpose-test-boundary-7d1e";
+    let mut body = Vec::new();
+    for (name, file, data) in parts {
+        body.extend_from_slice(format!("--{boundary}\r\n").as_bytes());
+        match file {
+            Some(f) => body.extend_from_slice(
+                format!(
+                    "Content-Disposition: form-data; name=\"{name}\"; filename=\"{f}\"\r\n\
+                     Content-Type: application/octet-stream\r\n\r\n"
+                )
+                .as_bytes(),
+            ),
+            None => body.extend_from_slice(
+                format!("Content-Disposition: form-data; name=\"{name}\"\r\n\r\n").as_bytes(),
+            ),
+        }
+        body.extend_from_slice(data);
+        body.extend_from_slice(b"\r\n");
+    }
+    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
+    (format!("multipart/form-data; boundary={boundary}"), body)
+}
+
+/// A zip archive of `(name, bytes)` entries, in the given order.
+pub fn zip_of(entries: &[(String, Vec<u8>)]) -> Vec<u8> {
+    use std::io::Write;
+    let mut zip = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+    for (name, data) in entries {
+        zip.start_file(name.as_str(), zip::write::SimpleFileOptions::default())
+            .expect("zip entry");
+        zip.write_all(data).expect("zip write");
+    }
+    zip.finish().expect("zip").into_inner()
+}
+
+/// A short synthetic drive from `dashpose::synth` (KITTI camera at a third of its resolution, no
+/// degradation, no supersampling) as an upload: frames, their zip, the KITTI `poses.txt`.
+pub struct SyntheticClip {
+    pub frames: Vec<image::GrayImage>,
+    pub zip: Vec<u8>,
+    pub poses_txt: String,
+    pub poses: Vec<dashpose::geometry::RelativePose>,
+    pub intrinsics: dashpose::geometry::Intrinsics,
+}
+
+impl SyntheticClip {
+    pub fn new(frames: usize, seed: u64) -> Self {
+        use dashpose::synth::{Preset, Sequence, SynthConfig};
+        let mut config = SynthConfig::new(Preset::Kitti, seed).with_size(414, 126);
+        config.frames = Some(frames);
+        config.supersample = false;
+        let intrinsics = config.intrinsics;
+        let sequence = Sequence::new(config).expect("synthetic sequence");
+        let (w, h) = (sequence.view().width as u32, sequence.view().height as u32);
+        let frames: Vec<image::GrayImage> = (0..sequence.len())
+            .map(|i| {
+                image::GrayImage::from_raw(w, h, sequence.render(i).image).expect("frame size")
+            })
+            .collect();
+        let entries: Vec<(String, Vec<u8>)> = frames
+            .iter()
+            .enumerate()
+            .map(|(i, img)| {
+                let mut out = std::io::Cursor::new(Vec::new());
+                img.write_to(&mut out, image::ImageFormat::Png)
+                    .expect("png");
+                (format!("{i:06}.png"), out.into_inner())
+            })
+            .collect();
+        let poses_txt: String = sequence
+            .poses()
+            .iter()
+            .map(|p| {
+                p.to_row_major_3x4()
+                    .iter()
+                    .map(|x| format!("{x:.12e}"))
+                    .collect::<Vec<_>>()
+                    .join(" ")
+                    + "\n"
+            })
+            .collect();
+        Self {
+            zip: zip_of(&entries),
+            frames,
+            poses_txt,
+            poses: sequence.poses().to_vec(),
+            intrinsics,
+        }
+    }
+}
