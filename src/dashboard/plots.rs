@@ -12,7 +12,7 @@ use crate::api::views::{PairPoseView, TrajectoryPointView};
 const TRAJ_W: f64 = 640.0;
 const TRAJ_H: f64 = 420.0;
 const CURVE_W: f64 = 420.0;
-const CURVE_H: f64 = 260.0;
+const CURVE_H: f64 = 210.0;
 const MARGIN: f64 = 36.0;
 /// Radius of a frame's dot, user units.
 const DOT_R: f64 = 4.0;
@@ -252,11 +252,17 @@ pub fn recall_svg(errors: &[Option<f64>], aucs: [f64; 3]) -> String {
     );
     for (t, auc) in AUC_THRESHOLDS_DEG.iter().zip(aucs) {
         let x = x_of(*t);
+        // Labels sit right of their line, the last one left of it, stacked so none overlap.
+        let (anchor, dx) = if *t < MAX_ERROR_DEG {
+            ("start", 3.0)
+        } else {
+            ("end", -3.0)
+        };
         let _ = write!(
             out,
-            r##"<line x1="{x:.1}" y1="{top}" x2="{x:.1}" y2="{bottom}" stroke="#999" stroke-dasharray="3 3"/><text x="{:.1}" y="{:.1}" font-size="11">AUC@{t} {:.1}%</text>"##,
-            x - 2.0,
-            top + 12.0 + 14.0 * (t / 10.0).floor(),
+            r##"<line x1="{x:.1}" y1="{top}" x2="{x:.1}" y2="{bottom}" stroke="#999" stroke-dasharray="3 3"/><text x="{:.1}" y="{:.1}" font-size="11" text-anchor="{anchor}">AUC@{t} {:.1}%</text>"##,
+            x + dx,
+            bottom - 8.0 - 14.0 * (t / 10.0).floor(),
             100.0 * auc
         );
     }
@@ -365,7 +371,7 @@ mod tests {
         ];
         let svg = trajectory_svg(&points, &pairs);
         assert_eq!(svg.matches("<circle class=\"frame\"").count(), 4);
-        assert!(svg.contains(&format!(r#"data-frame="2" data-confidence="0.000" cx="#)));
+        assert!(svg.contains(r#"data-frame="2" data-confidence="0.000" cx="#));
         assert!(svg.contains(&format!(r#"fill="{ORIGIN_COLOUR}""#)));
         assert_eq!(confidence_colour(0.0), "hsl(0,75%,42%)");
         assert_eq!(confidence_colour(1.0), "hsl(120,75%,42%)");

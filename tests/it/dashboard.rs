@@ -29,10 +29,10 @@ use dashpose::worker::{pipeline_factory, WorkerConfig, WorkerPool};
 use crate::support::{multipart, SyntheticClip};
 
 /// Frames of the synthetic clip: with gaps 1..=2, 2 * FRAMES - 3 pairs.
-const FRAMES: usize = 5;
+const FRAMES: usize = 8;
 /// Seed of the synthetic drive.
 const SEED: u64 = 11;
-/// Longest wait for the job (the real pipeline on 5 small frames takes seconds; this bounds a
+/// Longest wait for the job (the real pipeline on 8 small frames takes seconds; this bounds a
 /// hang on a loaded machine) and for a page element in the browser.
 const JOB_DEADLINE: Duration = Duration::from_secs(180);
 const ELEMENT_DEADLINE: Duration = Duration::from_secs(60);
