@@ -489,4 +489,34 @@ mod tests {
         assert!(!parse_flag("epipolar", None).unwrap());
         assert!(parse_flag("epipolar", Some("maybe")).is_err());
     }
+
+    #[test]
+    fn epipolar_lines_come_from_the_prior_when_the_pair_has_one() {
+        let record = |w: f64| crate::domain::spec::PoseRecord {
+            rotation_wxyz: [w, (1.0 - w * w).sqrt(), 0.0, 0.0],
+            translation: [0.0, 0.0, 1.0],
+        };
+        let view = |pose, prior| PairPoseView {
+            index: 0,
+            frames: [0, 1],
+            status: "ok".into(),
+            pose,
+            prior,
+            confidence: 1.0,
+            num_inliers: 1,
+            num_matches: 1,
+            failure: None,
+        };
+        let pose = || Some(crate::api::views::PoseView::new(&record(1.0)));
+        let prior = || Some(crate::api::views::PoseView::new(&record(0.9)));
+        let both = view(pose(), prior());
+        let (source, chosen) = epipolar_source(&both).expect("a source");
+        assert_eq!(source, "prior");
+        assert_eq!(chosen.rotation_wxyz[0], 0.9);
+        assert_eq!(
+            epipolar_source(&view(pose(), None)).map(|s| s.0),
+            Some("estimate")
+        );
+        assert!(epipolar_source(&view(None, None)).is_none());
+    }
 }

@@ -29,14 +29,13 @@ use tower::ServiceExt;
 use dashpose::api::{self, AppState};
 use dashpose::blobs::Blobs;
 use dashpose::geometry::{Intrinsics, RelativePose};
-use dashpose::pipeline::decode::DecodeLimits;
 use dashpose::pipeline::{
     Features, Keypoint, Match, PairEstimate, PipelineConfig, PipelineError, StageTimings,
 };
-use dashpose::store::{Store, StoreOptions};
+use dashpose::store::Store;
 use dashpose::worker::{pipeline_factory, Compute, ComputeFactory, WorkerConfig, WorkerPool};
 
-use crate::support::{multipart, zip_of, Part, SyntheticClip};
+use crate::support::{app_state, multipart, zip_of, Part, SyntheticClip};
 
 /// Longest a test waits for a job to reach a final state: the stand-in computes in microseconds,
 /// so this only bounds a hang.
@@ -291,17 +290,7 @@ impl Svc {
     async fn start(backend: Backend, workers: Option<ComputeFactory>) -> Option<Svc> {
         let dir = tempfile::tempdir().expect("temp dir");
         let url = database_url(backend, dir.path()).await?;
-        let store = Store::connect(&url, StoreOptions::default())
-            .await
-            .expect("connect");
-        store.migrate().await.expect("migrate");
-        let blobs = Blobs::open(dir.path().join("data")).expect("blobs");
-        let state = AppState::new(
-            store.clone(),
-            blobs.clone(),
-            64 << 20,
-            DecodeLimits::default(),
-        );
+        let (store, blobs, state) = app_state(&url, dir.path()).await;
         let mut svc = Svc {
             state,
             store,

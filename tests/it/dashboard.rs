@@ -19,14 +19,11 @@ use axum::body::Body;
 use axum::http::{HeaderMap, Request, StatusCode};
 use serde_json::{json, Value};
 
-use dashpose::api::{self, AppState};
-use dashpose::blobs::Blobs;
-use dashpose::pipeline::decode::DecodeLimits;
+use dashpose::api;
 use dashpose::pipeline::PipelineConfig;
-use dashpose::store::{Store, StoreOptions};
 use dashpose::worker::{pipeline_factory, WorkerConfig, WorkerPool};
 
-use crate::support::{multipart, SyntheticClip};
+use crate::support::{app_state, multipart, SyntheticClip};
 
 /// Frames of the synthetic clip: with gaps 1..=2, 2 * FRAMES - 3 pairs.
 const FRAMES: usize = 8;
@@ -58,17 +55,7 @@ impl Served {
     async fn start() -> Served {
         let dir = tempfile::tempdir().expect("temp dir");
         let url = format!("sqlite://{}", dir.path().join("dashpose.db").display());
-        let store = Store::connect(&url, StoreOptions::default())
-            .await
-            .expect("connect");
-        store.migrate().await.expect("migrate");
-        let blobs = Blobs::open(dir.path().join("data")).expect("blobs");
-        let state = AppState::new(
-            store.clone(),
-            blobs.clone(),
-            64 << 20,
-            DecodeLimits::default(),
-        );
+        let (store, blobs, state) = app_state(&url, dir.path()).await;
         let config = WorkerConfig {
             threads: 2,
             poll: Duration::from_millis(50),

@@ -121,3 +121,28 @@ impl SyntheticClip {
         }
     }
 }
+
+/// A migrated store at `url`, a blob directory under `dir` and the API state over both (64 MiB
+/// upload limit, default decode limits).
+pub async fn app_state(
+    url: &str,
+    dir: &std::path::Path,
+) -> (
+    dashpose::store::Store,
+    dashpose::blobs::Blobs,
+    dashpose::api::AppState,
+) {
+    use dashpose::store::{Store, StoreOptions};
+    let store = Store::connect(url, StoreOptions::default())
+        .await
+        .expect("connect");
+    store.migrate().await.expect("migrate");
+    let blobs = dashpose::blobs::Blobs::open(dir.join("data")).expect("blobs");
+    let state = dashpose::api::AppState::new(
+        store.clone(),
+        blobs.clone(),
+        64 << 20,
+        dashpose::pipeline::decode::DecodeLimits::default(),
+    );
+    (store, blobs, state)
+}
