@@ -7,17 +7,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 mode=${1:-ransac}
 features=${2:-sift}
-shared=${DASHPOSE_DATA:-../shared/data}
+source bench/common.sh
 seq_clean=$shared/kitti_odom_06_f000-050
-out=bench/out
-mkdir -p "$out"
-if [ ! -x bench/.venv/bin/python ]; then
-  python3 -m venv bench/.venv
-  bench/.venv/bin/pip install -q opencv-python-headless poselib numpy
-fi
-py=bench/.venv/bin/python
-[ -d "$out/kitti06_degraded/images" ] || $py ../shared/bench/degrade.py "$seq_clean" "$out/kitti06_degraded"
-cargo build --release --quiet
 echo "| sequence | method | AUC@5 | AUC@10 | AUC@20 | failures | median err (deg) | median ms/pair |"
 echo "| --- | --- | --- | --- | --- | --- | --- | --- |"
 for variant in clean degraded; do

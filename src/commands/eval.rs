@@ -29,6 +29,9 @@ pub struct Args {
     /// RANSAC seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Also compute the motion prior in modes that do not use it (its ms then count in the total).
+    #[arg(long)]
+    with_prior: bool,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     json: bool,
@@ -38,6 +41,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let mut config = PipelineConfig {
         mode: args.mode.parse::<Mode>()?,
         features: args.features.parse::<FeatureKind>()?,
+        prior: args.with_prior,
         ..PipelineConfig::default()
     };
     config.ransac.seed = args.seed;

@@ -53,11 +53,50 @@ pub struct PairOutcome {
     pub err_deg: Option<f64>,
     pub rot_err_deg: Option<f64>,
     pub trans_err_deg: Option<f64>,
+    /// The motion prior's errors, when the pipeline computed one.
+    pub prior_err_deg: Option<f64>,
+    pub prior_rot_err_deg: Option<f64>,
+    pub prior_trans_err_deg: Option<f64>,
     pub matches: usize,
     pub inliers: usize,
     pub failure: Option<String>,
     /// Milliseconds per stage for this pair; `features` counts both frames' extraction.
     pub ms: HashMap<String, f64>,
+}
+
+/// AUCs and median errors of one set of per-pair errors (failures are `None`, infinite).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ErrorSummary {
+    pub auc5: f64,
+    pub auc10: f64,
+    pub auc20: f64,
+    pub failures: usize,
+    pub median_err_deg: Option<f64>,
+    pub median_rot_err_deg: Option<f64>,
+    pub median_trans_err_deg: Option<f64>,
+}
+
+impl ErrorSummary {
+    /// From (max, rotation, translation) errors per pair.
+    pub fn new(errors: &[Option<(f64, f64, f64)>]) -> ErrorSummary {
+        let max: Vec<f64> = errors
+            .iter()
+            .map(|e| e.map_or(f64::INFINITY, |e| e.0))
+            .collect();
+        let auc = pose_auc(&max, &AUC_THRESHOLDS_DEG);
+        let of = |f: fn(&(f64, f64, f64)) -> f64| {
+            median(&errors.iter().flatten().map(f).collect::<Vec<_>>())
+        };
+        ErrorSummary {
+            auc5: auc[0],
+            auc10: auc[1],
+            auc20: auc[2],
+            failures: errors.iter().filter(|e| e.is_none()).count(),
+            median_err_deg: median(&max).filter(|m| m.is_finite()),
+            median_rot_err_deg: of(|e| e.1),
+            median_trans_err_deg: of(|e| e.2),
+        }
+    }
 }
 
 /// The report `dashpose eval --json` prints.
@@ -73,6 +112,12 @@ pub struct EvalReport {
     pub failures: usize,
     /// Median of the pair errors, failures counted as infinite (`null` if more than half failed).
     pub median_err_deg: Option<f64>,
+    /// Medians of the rotation and translation-direction errors of the pairs with a pose.
+    pub median_rot_err_deg: Option<f64>,
+    pub median_trans_err_deg: Option<f64>,
+    /// The same measures for the motion prior of every pair, when the pipeline computed one
+    /// (`--mode regressor`, or `--with-prior`).
+    pub prior: Option<ErrorSummary>,
     /// Median milliseconds per pair of each stage, plus `total`.
     pub ms_per_pair: HashMap<String, f64>,
     pub per_pair: Vec<PairOutcome>,
@@ -126,6 +171,7 @@ pub fn evaluate(
         timings.merge(tb);
         timings.merge(&estimate.timings);
         let error = estimate.pose.map(|p| p.error_against(&pair.b_from_a));
+        let prior_error = estimate.prior.map(|p| p.error_against(&pair.b_from_a));
         let mut ms: HashMap<String, f64> = timings.stages.iter().cloned().collect();
         ms.insert("total".into(), timings.total_ms());
         per_pair.push(PairOutcome {
@@ -134,6 +180,9 @@ pub fn evaluate(
             err_deg: error.map(|e| e.max_deg()),
             rot_err_deg: error.map(|e| e.rotation_deg),
             trans_err_deg: error.map(|e| e.translation_deg),
+            prior_err_deg: prior_error.map(|e| e.max_deg()),
+            prior_rot_err_deg: prior_error.map(|e| e.rotation_deg),
+            prior_trans_err_deg: prior_error.map(|e| e.translation_deg),
             matches: estimate.matches.len(),
             inliers: estimate.num_inliers,
             failure: estimate.failure.clone(),
@@ -177,11 +226,21 @@ pub fn summarize(
     seq: &Path,
     per_pair: Vec<PairOutcome>,
 ) -> EvalReport {
-    let errors: Vec<f64> = per_pair
+    let triple = |e: Option<f64>, r: Option<f64>, t: Option<f64>| Some((e?, r?, t?));
+    let pose = ErrorSummary::new(
+        &per_pair
+            .iter()
+            .map(|p| triple(p.err_deg, p.rot_err_deg, p.trans_err_deg))
+            .collect::<Vec<_>>(),
+    );
+    let prior_errors: Vec<_> = per_pair
         .iter()
-        .map(|p| p.err_deg.unwrap_or(f64::INFINITY))
+        .map(|p| triple(p.prior_err_deg, p.prior_rot_err_deg, p.prior_trans_err_deg))
         .collect();
-    let auc = pose_auc(&errors, &AUC_THRESHOLDS_DEG);
+    let prior = prior_errors
+        .iter()
+        .any(|e| e.is_some())
+        .then(|| ErrorSummary::new(&prior_errors));
     let mut stage_names: Vec<&String> = per_pair.iter().flat_map(|p| p.ms.keys()).collect();
     stage_names.sort();
     stage_names.dedup();
@@ -195,17 +254,19 @@ pub fn summarize(
             (s.clone(), median(&values).unwrap_or(0.0))
         })
         .collect();
-    let median_err = median(&errors).filter(|m| m.is_finite());
     EvalReport {
         mode,
         features,
         sequence: seq.display().to_string(),
-        auc5: auc[0],
-        auc10: auc[1],
-        auc20: auc[2],
+        auc5: pose.auc5,
+        auc10: pose.auc10,
+        auc20: pose.auc20,
         pairs: per_pair.len(),
-        failures: per_pair.iter().filter(|p| p.err_deg.is_none()).count(),
-        median_err_deg: median_err,
+        failures: pose.failures,
+        median_err_deg: pose.median_err_deg,
+        median_rot_err_deg: pose.median_rot_err_deg,
+        median_trans_err_deg: pose.median_trans_err_deg,
+        prior,
         ms_per_pair,
         per_pair,
     }
@@ -231,8 +292,7 @@ pub fn format_table(r: &EvalReport) -> String {
     let mut out = format!(
         "sequence {}  mode {}  features {}\n\
          pairs {}  failures {}  median error {}\n\
-         AUC@5   AUC@10  AUC@20\n{:.4}  {:.4}  {:.4}\n\
-         median ms per pair:",
+         AUC@5   AUC@10  AUC@20\n{:.4}  {:.4}  {:.4}\n",
         r.sequence,
         r.mode,
         r.features,
@@ -244,6 +304,17 @@ pub fn format_table(r: &EvalReport) -> String {
         r.auc10,
         r.auc20
     );
+    if let Some(p) = &r.prior {
+        out = format!(
+            "{out}prior: AUC@5/10/20 {:.4} {:.4} {:.4}, median error {}\n",
+            p.auc5,
+            p.auc10,
+            p.auc20,
+            p.median_err_deg
+                .map_or("inf".to_string(), |m| format!("{m:.3}°"))
+        );
+    }
+    out.push_str("median ms per pair:");
     let mut stages: Vec<_> = r.ms_per_pair.iter().collect();
     stages.sort_by(|a, b| a.0.cmp(b.0));
     for (stage, ms) in stages {
@@ -264,6 +335,9 @@ mod tests {
             err_deg: err,
             rot_err_deg: err,
             trans_err_deg: err,
+            prior_err_deg: err.map(|e| e * 2.0),
+            prior_rot_err_deg: err.map(|e| e * 2.0),
+            prior_trans_err_deg: err.map(|e| e * 2.0),
             matches: 0,
             inliers: 0,
             failure: err.is_none().then(|| "no pose".into()),
@@ -289,7 +363,14 @@ mod tests {
             "same curve as geometry::auc's hand example"
         );
         assert_eq!(r.median_err_deg, Some(3.0));
+        assert_eq!(
+            r.median_rot_err_deg,
+            Some(2.0),
+            "over the pairs with a pose"
+        );
         assert_eq!(r.ms_per_pair["total"], 5.0);
+        let prior = r.prior.expect("pairs carry prior errors");
+        assert_eq!((prior.failures, prior.median_err_deg), (1, Some(6.0)));
     }
 
     #[test]

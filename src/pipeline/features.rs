@@ -1,9 +1,11 @@
 //! The feature stage's interface: keypoints with descriptors for one grayscale frame, produced by
-//! any [`FeatureExtractor`] (SIFT in Rust, or the learned ONNX extractor), plus the compact binary
-//! form in which workers store them as blobs between the prepare and pair tasks.
+//! any [`FeatureExtractor`] (SIFT in Rust, or the learned ONNX extractor), the frame's dense map
+//! for the motion prior when the pipeline computes one, plus the compact binary form in which
+//! workers store them as blobs between the prepare and pair tasks.
 
 use image::GrayImage;
 
+use super::learned::DenseMap;
 use super::PipelineError;
 
 /// One keypoint in pixel coordinates of the frame it was detected in.
@@ -27,6 +29,28 @@ pub struct Features {
     pub keypoints: Vec<Keypoint>,
     pub descriptor_dim: usize,
     pub descriptors: Vec<f32>,
+    /// Dense descriptor map at the regressor's input size (`prior::MotionPrior::map`).
+    pub prior_map: Option<PriorMap>,
+}
+
+/// An owned dense descriptor map, channel-major (`data[(c * rows + y) * cols + x]`).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct PriorMap {
+    pub dim: usize,
+    pub rows: usize,
+    pub cols: usize,
+    pub data: Vec<f32>,
+}
+
+impl PriorMap {
+    pub fn view(&self) -> DenseMap<'_> {
+        DenseMap {
+            dim: self.dim,
+            rows: self.rows,
+            cols: self.cols,
+            data: &self.data,
+        }
+    }
 }
 
 /// A feature extractor owned by one compute thread (it may hold an ONNX session or scratch
@@ -37,8 +61,10 @@ pub trait FeatureExtractor: Send {
     fn extract(&mut self, image: &GrayImage) -> Result<Features, PipelineError>;
 }
 
-/// Magic and version of the blob format: bump the version on any layout change.
-const BLOB_MAGIC: &[u8; 8] = b"DPFEAT01";
+/// Magic and version of the blob format: bump the version on any layout change. Version 2 adds
+/// the optional prior map after the descriptors; version 1 blobs (no map) still read.
+const BLOB_MAGIC: &[u8; 8] = b"DPFEAT02";
+const BLOB_MAGIC_V1: &[u8; 8] = b"DPFEAT01";
 const KEYPOINT_FLOATS: usize = 5;
 
 impl Features {
@@ -77,29 +103,64 @@ impl Features {
         for v in &self.descriptors {
             out.extend_from_slice(&v.to_le_bytes());
         }
+        // The map as f16: half the bytes of f32 (245 KB instead of 983 KB per frame at 1920 cells
+        // of 128-D); unit vectors lose < 1e-3 per component.
+        match &self.prior_map {
+            None => out.extend_from_slice(&0u32.to_le_bytes()),
+            Some(m) => {
+                out.extend_from_slice(&1u32.to_le_bytes());
+                for v in [m.dim, m.rows, m.cols] {
+                    out.extend_from_slice(&(v as u32).to_le_bytes());
+                }
+                for v in &m.data {
+                    out.extend_from_slice(&half::f16::from_f32(*v).to_le_bytes());
+                }
+            }
+        }
         out
     }
 
     /// Parses [`Features::to_bytes`] output; any size or magic mismatch is an error, never a panic.
     pub fn from_bytes(bytes: &[u8]) -> Result<Features, PipelineError> {
         let corrupt = |why: &str| PipelineError::CorruptFeatures(why.to_string());
-        if bytes.len() < 24 || &bytes[..8] != BLOB_MAGIC {
-            return Err(corrupt("missing DPFEAT01 header"));
-        }
-        let word = |i: usize| u32::from_le_bytes(bytes[8 + 4 * i..12 + 4 * i].try_into().unwrap());
-        let (width, height, count, dim) = (word(0), word(1), word(2) as usize, word(3) as usize);
+        let version = match bytes.get(..8) {
+            Some(m) if m == BLOB_MAGIC => 2,
+            Some(m) if m == BLOB_MAGIC_V1 => 1,
+            _ => return Err(corrupt("missing DPFEAT02 (or DPFEAT01) header")),
+        };
+        let word_at = |offset: usize| -> Option<u32> {
+            let b = bytes.get(offset..offset + 4)?;
+            Some(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        };
+        let truncated = || corrupt(&format!("truncated at {} bytes", bytes.len()));
+        let word = |i: usize| word_at(8 + 4 * i).ok_or_else(truncated);
+        let (width, height, count, dim) =
+            (word(0)?, word(1)?, word(2)? as usize, word(3)? as usize);
         let floats = count
             .checked_mul(KEYPOINT_FLOATS + dim)
             .ok_or_else(|| corrupt("counts overflow"))?;
-        if bytes.len() != 24 + 4 * floats {
-            return Err(corrupt(&format!(
+        let features_end = floats
+            .checked_mul(4)
+            .and_then(|n| n.checked_add(24))
+            .ok_or_else(|| corrupt("counts overflow"))?;
+        let wrong_size = || {
+            corrupt(&format!(
                 "{} bytes for {count} keypoints of {dim}-D descriptors",
                 bytes.len()
-            )));
-        }
-        let mut values = bytes[24..]
+            ))
+        };
+        let prior_map = match version {
+            1 if bytes.len() == features_end => None,
+            2 => match word_at(features_end) {
+                Some(0) if bytes.len() == features_end + 4 => None,
+                Some(1) => Some(read_prior_map(&bytes[features_end + 4..])?),
+                _ => return Err(wrong_size()),
+            },
+            _ => return Err(wrong_size()),
+        };
+        let mut values = bytes[24..features_end]
             .chunks_exact(4)
-            .map(|c| f32::from_le_bytes(c.try_into().unwrap()));
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]));
         let keypoints = (0..count)
             .map(|_| {
                 let mut k = [0f32; KEYPOINT_FLOATS];
@@ -120,8 +181,42 @@ impl Features {
             keypoints,
             descriptor_dim: dim,
             descriptors,
+            prior_map,
         })
     }
+}
+
+/// The map section of a version-2 blob: dim, rows, cols (u32) and `dim * rows * cols` f16.
+fn read_prior_map(bytes: &[u8]) -> Result<PriorMap, PipelineError> {
+    let corrupt = |why: String| PipelineError::CorruptFeatures(why);
+    let header: Vec<usize> = bytes
+        .get(..12)
+        .ok_or_else(|| corrupt("prior map header truncated".into()))?
+        .chunks_exact(4)
+        .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]) as usize)
+        .collect();
+    let (dim, rows, cols) = (header[0], header[1], header[2]);
+    let values = dim
+        .checked_mul(rows)
+        .and_then(|n| n.checked_mul(cols))
+        .ok_or_else(|| corrupt("prior map sizes overflow".into()))?;
+    if bytes.len() - 12 != values.saturating_mul(2) {
+        return Err(corrupt(format!(
+            "prior map of {dim}x{rows}x{cols} needs {} bytes, found {}",
+            values.saturating_mul(2),
+            bytes.len() - 12
+        )));
+    }
+    let data = bytes[12..]
+        .chunks_exact(2)
+        .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+        .collect();
+    Ok(PriorMap {
+        dim,
+        rows,
+        cols,
+        data,
+    })
 }
 
 #[cfg(test)]
@@ -150,6 +245,7 @@ mod tests {
             ],
             descriptor_dim: 3,
             descriptors: vec![0.1, 0.2, 0.3, 0.4, 0.5, 0.6],
+            prior_map: None,
         }
     }
 
@@ -159,11 +255,41 @@ mod tests {
         assert_eq!(Features::from_bytes(&f.to_bytes()).unwrap(), f);
     }
 
+    fn with_map() -> Features {
+        Features {
+            prior_map: Some(PriorMap {
+                dim: 2,
+                rows: 1,
+                cols: 3,
+                // Exactly representable in f16, so the round trip is exact.
+                data: vec![0.5, -0.25, 1.0, 0.0, -1.0, 0.125],
+            }),
+            ..sample()
+        }
+    }
+
+    #[test]
+    fn blob_round_trip_with_prior_map() {
+        let f = with_map();
+        assert_eq!(Features::from_bytes(&f.to_bytes()).unwrap(), f);
+    }
+
+    #[test]
+    fn version_1_blobs_still_read() {
+        let f = sample();
+        let mut bytes = f.to_bytes();
+        bytes.truncate(bytes.len() - 4); // v1 had no map section
+        bytes[..8].copy_from_slice(BLOB_MAGIC_V1);
+        assert_eq!(Features::from_bytes(&bytes).unwrap(), f);
+    }
+
     #[test]
     fn truncated_blob_is_an_error() {
-        let bytes = sample().to_bytes();
-        for cut in [0, 7, 23, bytes.len() - 1] {
-            assert!(Features::from_bytes(&bytes[..cut]).is_err(), "cut at {cut}");
+        for f in [sample(), with_map()] {
+            let bytes = f.to_bytes();
+            for cut in [0, 7, 23, 30, bytes.len() - 13, bytes.len() - 1] {
+                assert!(Features::from_bytes(&bytes[..cut]).is_err(), "cut at {cut}");
+            }
         }
     }
 }

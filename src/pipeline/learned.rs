@@ -123,6 +123,61 @@ impl LearnedExtractor {
         }
     }
 
+    /// The dense 1/8 descriptor map of `image` alone (no keypoints): what the motion prior needs.
+    pub fn dense(&mut self, image: &GrayImage) -> Result<DenseMap<'_>, PipelineError> {
+        self.run_model(image)?;
+        self.dense_map()
+            .ok_or_else(|| self.output_error("descriptor map vanished".into()))
+    }
+
+    /// Runs the network on `image` (edge-padded to a multiple of 8); both outputs are checked and
+    /// kept in `self.outputs`. Returns the padded width and the descriptor size.
+    fn run_model(&mut self, image: &GrayImage) -> Result<(usize, usize), PipelineError> {
+        check_frame_size(image, "frame given to the learned extractor")?;
+        let (width, height) = (image.width() as usize, image.height() as usize);
+        let (pw, ph) = (
+            width.div_ceil(CELL_PX) * CELL_PX,
+            height.div_ceil(CELL_PX) * CELL_PX,
+        );
+        // Edge padding, as in training (`infer.pad8`): no artificial edge at the frame border.
+        self.input.clear();
+        self.input.reserve(pw * ph);
+        let pixels = image.as_raw();
+        for y in 0..ph {
+            let row = &pixels[y.min(height - 1) * width..][..width];
+            self.input.extend(row.iter().map(|&p| p as f32 / 255.0));
+            let last = row[width - 1] as f32 / 255.0;
+            self.input.extend(std::iter::repeat_n(last, pw - width));
+        }
+        let mut outputs = std::mem::take(&mut self.outputs);
+        let run = self.model.run(
+            &[1, 1, ph, pw],
+            &self.input,
+            &INPUT_NAME_OUTPUTS,
+            &mut outputs,
+        );
+        self.outputs = outputs;
+        run?;
+        if self.outputs[0].shape != [1, 1, ph, pw] {
+            return Err(self.output_error(format!(
+                "heatmap has shape {:?}, expected [1, 1, {ph}, {pw}]",
+                self.outputs[0].shape
+            )));
+        }
+        let dim = match self.dense_map() {
+            Some(m) if m.rows == ph / CELL_PX && m.cols == pw / CELL_PX => m.dim,
+            _ => {
+                return Err(self.output_error(format!(
+                    "descriptors have shape {:?}, expected [1, D, {}, {}]",
+                    self.outputs[1].shape,
+                    ph / CELL_PX,
+                    pw / CELL_PX
+                )))
+            }
+        };
+        Ok((pw, dim))
+    }
+
     fn output_error(&self, what: String) -> PipelineError {
         PipelineError::Extraction(format!("{}: {what}", self.model.path().display()))
     }
@@ -253,48 +308,8 @@ impl FeatureExtractor for LearnedExtractor {
     }
 
     fn extract(&mut self, image: &GrayImage) -> Result<Features, PipelineError> {
-        check_frame_size(image, "frame given to the learned extractor")?;
+        let (pw, dim) = self.run_model(image)?;
         let (width, height) = (image.width() as usize, image.height() as usize);
-        let (pw, ph) = (
-            width.div_ceil(CELL_PX) * CELL_PX,
-            height.div_ceil(CELL_PX) * CELL_PX,
-        );
-        // Edge padding, as in training (`infer.pad8`): no artificial edge at the frame border.
-        self.input.clear();
-        self.input.reserve(pw * ph);
-        let pixels = image.as_raw();
-        for y in 0..ph {
-            let row = &pixels[y.min(height - 1) * width..][..width];
-            self.input.extend(row.iter().map(|&p| p as f32 / 255.0));
-            let last = row[width - 1] as f32 / 255.0;
-            self.input.extend(std::iter::repeat_n(last, pw - width));
-        }
-        let mut outputs = std::mem::take(&mut self.outputs);
-        let run = self.model.run(
-            &[1, 1, ph, pw],
-            &self.input,
-            &INPUT_NAME_OUTPUTS,
-            &mut outputs,
-        );
-        self.outputs = outputs;
-        run?;
-        if self.outputs[0].shape != [1, 1, ph, pw] {
-            return Err(self.output_error(format!(
-                "heatmap has shape {:?}, expected [1, 1, {ph}, {pw}]",
-                self.outputs[0].shape
-            )));
-        }
-        let dim = match self.dense_map() {
-            Some(m) if m.rows == ph / CELL_PX && m.cols == pw / CELL_PX => m.dim,
-            _ => {
-                return Err(self.output_error(format!(
-                    "descriptors have shape {:?}, expected [1, D, {}, {}]",
-                    self.outputs[1].shape,
-                    ph / CELL_PX,
-                    pw / CELL_PX
-                )))
-            }
-        };
         let heat = std::mem::take(&mut self.outputs[0].data);
         self.non_maximum_suppression(&heat, pw, width, height);
         self.select_spread(width, height);
@@ -305,6 +320,7 @@ impl FeatureExtractor for LearnedExtractor {
             keypoints: Vec::with_capacity(self.candidates.len()),
             descriptor_dim: dim,
             descriptors: vec![0.0; self.candidates.len() * dim],
+            prior_map: None,
         };
         let Some(map) = self.dense_map() else {
             return Err(self.output_error("descriptor map vanished".into()));

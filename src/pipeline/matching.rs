@@ -140,6 +140,7 @@ mod tests {
                 .collect(),
             descriptor_dim: 2,
             descriptors: descs.iter().flatten().copied().collect(),
+            prior_map: None,
         }
     }
 

@@ -8,8 +8,11 @@
 //! ```
 //!
 //! Which stages run is a [`Mode`], the paper's ablations (Table III). A mode whose model has not
-//! landed is an error ([`PipelineError::ModeUnavailable`]), never a silent fallback.
+//! landed is an error ([`PipelineError::ModeUnavailable`]), never a silent fallback. The motion
+//! prior (`prior.rs`) is computed whenever the mode needs it or the config asks for it (the
+//! service always does, so every stored pair carries its prior).
 
+pub mod correlation;
 pub mod decode;
 pub mod estimate;
 pub mod features;
@@ -17,6 +20,7 @@ pub mod image_io;
 pub mod learned;
 pub mod matching;
 pub mod onnx;
+pub mod prior;
 pub mod sift;
 pub mod timings;
 
@@ -26,7 +30,7 @@ use std::str::FromStr;
 use image::GrayImage;
 
 pub use estimate::PairEstimate;
-pub use features::{FeatureExtractor, Features, Keypoint};
+pub use features::{FeatureExtractor, Features, Keypoint, PriorMap};
 pub use matching::{Match, MatchOptions};
 pub use timings::StageTimings;
 
@@ -96,6 +100,16 @@ impl Mode {
             Mode::PriorScorer => "prior-scorer",
             Mode::Full => "full",
         }
+    }
+
+    /// Modes whose answer or whose matcher/scorer use the motion prior.
+    pub fn needs_prior(&self) -> bool {
+        !matches!(self, Mode::Ransac)
+    }
+
+    /// Every mode but the regressor's matches keypoints.
+    pub fn needs_keypoints(&self) -> bool {
+        !matches!(self, Mode::Regressor)
     }
 }
 
@@ -175,6 +189,8 @@ pub struct PipelineConfig {
     pub max_keypoints: usize,
     pub matching: MatchOptions,
     pub ransac: RansacOptions,
+    /// Compute the motion prior even when the mode does not need it (reported with the pair).
+    pub prior: bool,
 }
 
 impl Default for PipelineConfig {
@@ -185,21 +201,31 @@ impl Default for PipelineConfig {
             max_keypoints: DEFAULT_MAX_KEYPOINTS,
             matching: MatchOptions::default(),
             ransac: RansacOptions::default(),
+            prior: true,
         }
     }
 }
 
-/// One pipeline instance, owned by one compute thread (extractors may hold ONNX sessions).
+impl PipelineConfig {
+    pub fn computes_prior(&self) -> bool {
+        self.prior || self.mode.needs_prior()
+    }
+}
+
+/// One pipeline instance, owned by one compute thread (extractors and the prior hold ONNX
+/// sessions).
 pub struct Pipeline {
     config: PipelineConfig,
-    extractor: Box<dyn FeatureExtractor>,
+    /// `None` in the regressor mode, which matches nothing.
+    extractor: Option<Box<dyn FeatureExtractor>>,
+    prior: Option<prior::MotionPrior>,
 }
 
 impl Pipeline {
     /// Builds the stages the config asks for; a stage that does not exist yet is an error.
     pub fn new(config: PipelineConfig) -> Result<Self, PipelineError> {
         match config.mode {
-            Mode::Ransac => {}
+            Mode::Ransac | Mode::Regressor => {}
             other => {
                 return Err(PipelineError::ModeUnavailable {
                     mode: other.to_string(),
@@ -207,26 +233,51 @@ impl Pipeline {
                 })
             }
         }
-        let extractor = new_extractor(config.features, config.max_keypoints)?;
-        Ok(Self { config, extractor })
+        let extractor = match config.mode.needs_keypoints() {
+            true => Some(new_extractor(config.features, config.max_keypoints)?),
+            false => None,
+        };
+        let prior = match config.computes_prior() {
+            true => Some(prior::MotionPrior::new()?),
+            false => None,
+        };
+        Ok(Self {
+            config,
+            extractor,
+            prior,
+        })
     }
 
     pub fn config(&self) -> &PipelineConfig {
         &self.config
     }
 
-    /// Features of one frame, with the stage's milliseconds.
+    /// Features of one frame (and its prior map when the prior runs), with the stages' ms.
     pub fn extract(
         &mut self,
         image: &GrayImage,
     ) -> Result<(Features, StageTimings), PipelineError> {
         let mut timings = StageTimings::default();
-        let features = timings.time("features", || self.extractor.extract(image))?;
+        let mut features = match &mut self.extractor {
+            Some(extractor) => timings.time("features", || extractor.extract(image))?,
+            None => {
+                image_io::check_frame_size(image, "frame")?;
+                Features {
+                    width: image.width(),
+                    height: image.height(),
+                    ..Features::default()
+                }
+            }
+        };
+        if let Some(prior) = &mut self.prior {
+            features.prior_map = Some(timings.time("prior_map", || prior.map(image))?);
+        }
         Ok((features, timings))
     }
 
     /// Relative pose `T_b_a` of one pair from stored features. Never fails: a pair without a
-    /// pose carries the reason in `failure`.
+    /// pose carries the reason in `failure`; a prior that cannot be computed leaves `prior`
+    /// empty (and is the failure in the regressor mode).
     pub fn estimate_pair(
         &mut self,
         a: &Features,
@@ -234,7 +285,28 @@ impl Pipeline {
         k_a: &Intrinsics,
         k_b: &Intrinsics,
     ) -> PairEstimate {
-        estimate::estimate_pair(&self.config, a, b, k_a, k_b)
+        let mut timings = StageTimings::default();
+        let prior = self
+            .prior
+            .as_mut()
+            .map(|p| timings.time("regressor", || p.regress(a, b, k_a, k_b)));
+        let mut out = match self.config.mode {
+            Mode::Regressor => PairEstimate::default(),
+            _ => estimate::estimate_pair(&self.config, a, b, k_a, k_b),
+        };
+        match prior {
+            Some(Ok(pose)) => out.prior = Some(pose),
+            Some(Err(err)) if self.config.mode == Mode::Regressor => {
+                out.failure = Some(format!("motion prior: {err}"))
+            }
+            _ => {}
+        }
+        if self.config.mode == Mode::Regressor {
+            out.pose = out.prior;
+        }
+        timings.merge(&out.timings);
+        out.timings = timings;
+        out
     }
 }
 

@@ -248,6 +248,7 @@ impl Compute for TableCompute {
             keypoints: vec![keypoint],
             descriptor_dim: 1,
             descriptors: vec![k as f32],
+            prior_map: None,
         };
         Ok((features, timings))
     }
@@ -1082,6 +1083,10 @@ async fn real_pipeline_job_succeeds_with_every_pair_served(backend: Backend) {
             pair["status"] == "ok" || pair["failure"].is_string(),
             "{pair}"
         );
+        // The service always runs the motion prior: every pair carries one, a unit quaternion.
+        let q = pair["prior"]["rotation_wxyz"].as_array().expect("prior");
+        let norm: f64 = q.iter().map(|v| v.as_f64().unwrap().powi(2)).sum();
+        assert!((norm - 1.0).abs() < 1e-6, "{pair}");
     }
     svc.stop().await;
 }

@@ -285,6 +285,7 @@ impl FeatureExtractor for SiftExtractor {
             keypoints,
             descriptor_dim: DESCRIPTOR_DIM,
             descriptors,
+            prior_map: None,
         })
     }
 }
