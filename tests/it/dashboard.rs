@@ -62,13 +62,8 @@ impl Served {
             name: "dashboard-test".into(),
             ..WorkerConfig::default()
         };
-        let pool = WorkerPool::spawn(
-            store,
-            blobs,
-            config,
-            pipeline_factory(PipelineConfig::default()),
-        )
-        .expect("workers");
+        let pool = WorkerPool::spawn(store, blobs, config, pipeline_factory(pipeline_config()))
+            .expect("workers");
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
             .await
             .expect("bind");
@@ -158,6 +153,22 @@ impl Served {
     }
 }
 
+/// The service's default pipeline, with the motion prior only when its model file is present
+/// (the regressor's ONNX is produced by training and may not be there yet): these tests are
+/// about the pages, and check the prior's epipolar lines whenever the pairs carry a prior.
+fn pipeline_config() -> PipelineConfig {
+    let mut config = PipelineConfig::default();
+    let model = dashpose::pipeline::prior::default_model_path();
+    if config.prior && !model.is_file() {
+        eprintln!(
+            "dashboard tests: {} is absent; running without the motion prior",
+            model.display()
+        );
+        config.prior = false;
+    }
+    config
+}
+
 fn text(body: &[u8]) -> String {
     String::from_utf8_lossy(body).into_owned()
 }
@@ -228,9 +239,14 @@ async fn dashboard_pages_and_match_picture_over_http() {
     assert!(green > 0, "inlier matches are drawn green");
     let (status, headers, lines) = svc.get(&format!("{png_path}?epipolar=1")).await;
     assert_eq!(status, StatusCode::OK);
+    let expected = if poses["pairs"][0]["prior"].is_object() {
+        "prior"
+    } else {
+        "estimate"
+    };
     assert_eq!(
-        headers["x-epipolar-source"], "estimate",
-        "no regressor yet: the lines are the estimate's"
+        headers["x-epipolar-source"], expected,
+        "the prior's lines when the pair has one, else the estimate's"
     );
     assert_ne!(lines, plain, "epipolar lines change the picture");
 
