@@ -446,11 +446,19 @@ pub async fn get_pair_matches_png(
         .into_response())
 }
 
+/// Pictures drawn at once by this process; further requests wait their turn, so a burst of views
+/// (or a first view of a long video, which decodes it) cannot take every core from the workers.
+const MAX_CONCURRENT_DRAWINGS: usize = 2;
+static DRAWINGS: tokio::sync::Semaphore =
+    tokio::sync::Semaphore::const_new(MAX_CONCURRENT_DRAWINGS);
+
 /// Runs `f` on a named OS thread (decoding and drawing are compute, never run on the runtime)
 /// and awaits its answer.
 async fn on_drawing_thread<T: Send + 'static>(
     f: impl FnOnce() -> Result<T, picture::PictureError> + Send + 'static,
 ) -> Result<T, picture::PictureError> {
+    // The semaphore is never closed; holding the permit until the answer arrives bounds threads.
+    let _permit = DRAWINGS.acquire().await.ok();
     let (tx, rx) = tokio::sync::oneshot::channel();
     let spawned = std::thread::Builder::new()
         .name("dashboard-draw".into())
