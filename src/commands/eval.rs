@@ -32,6 +32,9 @@ pub struct Args {
     /// Also compute the motion prior in modes that do not use it (its ms then count in the total).
     #[arg(long)]
     with_prior: bool,
+    /// Re-match inside the motion prior's epipolar band (implies the prior).
+    #[arg(long)]
+    guided: bool,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     json: bool,
@@ -41,9 +44,10 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let mut config = PipelineConfig {
         mode: args.mode.parse::<Mode>()?,
         features: args.features.parse::<FeatureKind>()?,
-        prior: args.with_prior,
+        prior: args.with_prior || args.guided,
         ..PipelineConfig::default()
     };
+    config.matching.guided = args.guided;
     config.ransac.seed = args.seed;
     let options = EvalOptions {
         sequence: args.sequence,

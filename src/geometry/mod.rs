@@ -39,4 +39,6 @@ pub use relative::{
     estimate_relative_pose, estimate_relative_pose_with, Correspondences, EssentialModel,
     RansacReport,
 };
-pub use sampson::{sampson_distance, sampson_distance_sq, SAMPSON_THRESHOLD_PAPER_PX2};
+pub use sampson::{
+    fundamental_from_essential, sampson_distance, sampson_distance_sq, SAMPSON_THRESHOLD_PAPER_PX2,
+};

@@ -1,4 +1,5 @@
-//! Pair estimation for the modes that exist: match the two frames' features, then robustly
+//! Pair estimation for the modes that exist: match the two frames' features (and, with
+//! `matching.guided` and a motion prior, re-match inside the prior's epipolar band), then robustly
 //! estimate `T_b_a` with the geometry core's RANSAC. The result carries everything the service
 //! stores and serves for a pair (pose, matches, inlier flags, timings) and, when no pose could be
 //! found, the reason.
@@ -6,10 +7,12 @@
 use nalgebra::Point2;
 
 use super::features::Features;
-use super::matching::{match_mutual_nearest, Match};
+use super::matching::{adaptive_band_px, match_guided, match_mutual_nearest, Match};
 use super::timings::StageTimings;
 use super::PipelineConfig;
-use crate::geometry::{estimate_relative_pose, Intrinsics, RelativePose};
+use crate::geometry::{
+    estimate_relative_pose, fundamental_from_essential, Intrinsics, RelativePose,
+};
 
 /// Fewest inliers for a pose to be reported at all; below this the pose is noise. Five fit any
 /// minimal sample exactly, so a few more are needed to mean anything.
@@ -32,18 +35,27 @@ pub struct PairEstimate {
     pub timings: StageTimings,
 }
 
-/// Matches `a` against `b` and estimates the pose; never panics on degenerate input.
+/// Matches `a` against `b` and estimates the pose; never panics on degenerate input. `prior`
+/// guides the matching when `config.matching.guided` is set.
 pub fn estimate_pair(
     config: &PipelineConfig,
     a: &Features,
     b: &Features,
     k_a: &Intrinsics,
     k_b: &Intrinsics,
+    prior: Option<&RelativePose>,
 ) -> PairEstimate {
     let mut out = PairEstimate::default();
     out.matches = out
         .timings
         .time("matching", || match_mutual_nearest(a, b, &config.matching));
+    if let (true, Some(prior)) = (config.matching.guided, prior) {
+        out.matches = out.timings.time("guided_matching", || {
+            let f = fundamental_from_essential(&prior.essential(), k_a, k_b);
+            let band = adaptive_band_px(a, b, &out.matches, &f);
+            match_guided(a, b, &f, band, &config.matching)
+        });
+    }
     out.inliers = vec![false; out.matches.len()];
     let (points_a, points_b): (Vec<Point2<f64>>, Vec<Point2<f64>>) = out
         .matches

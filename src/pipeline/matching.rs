@@ -7,6 +7,15 @@
 //!              ├─► S = A·Bᵀ (sgemm)┤
 //! B (n_b x d) ─┘                   └─► best row of A per column of B (mutual check)
 //! ```
+//!
+//! Guided re-matching ([`match_guided`]) runs the same search with a gate: only keypoints of B
+//! within a band around the epipolar line of the motion prior compete, so the ratio test is
+//! taken among plausible partners and repeated structure elsewhere in the frame no longer makes
+//! a good match ambiguous. The band adapts to the prior ([`adaptive_band_px`]): a few times the
+//! median line distance of the unguided matches, so a wrong prior widens the band until the
+//! search is nearly unguided instead of discarding the true matches.
+
+use nalgebra::Matrix3;
 
 use super::features::Features;
 
@@ -16,6 +25,13 @@ pub const DEFAULT_RATIO: f32 = 0.8;
 
 /// Rows of A multiplied at once: bounds the similarity scratch to `BLOCK_ROWS x n_b` floats.
 const BLOCK_ROWS: usize = 256;
+/// Band half-width per median epipolar distance of the unguided matches.
+pub const BAND_PER_MEDIAN: f64 = 3.0;
+/// Narrowest band, pixels: below this keypoint noise and the 1/8-resolution prior would cut true
+/// matches.
+pub const MIN_BAND_PX: f64 = 4.0;
+/// Widest band, pixels: beyond it the gate no longer removes competitors.
+pub const MAX_BAND_PX: f64 = 60.0;
 
 /// A putative correspondence: keypoint `a` of frame A with keypoint `b` of frame B.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -33,6 +49,8 @@ pub struct MatchOptions {
     pub ratio: f32,
     /// Keep only matches that are also B's nearest neighbour in A.
     pub mutual: bool,
+    /// Re-match inside the motion prior's epipolar band when a prior exists ([`match_guided`]).
+    pub guided: bool,
 }
 
 impl Default for MatchOptions {
@@ -40,12 +58,110 @@ impl Default for MatchOptions {
         Self {
             ratio: DEFAULT_RATIO,
             mutual: true,
+            guided: false,
         }
     }
 }
 
+/// Which (A, B) keypoint pairs may match; monomorphised, so the open gate costs nothing.
+trait Gate {
+    fn allows(&self, i: usize, j: usize) -> bool;
+}
+
+struct Open;
+
+impl Gate for Open {
+    #[inline(always)]
+    fn allows(&self, _: usize, _: usize) -> bool {
+        true
+    }
+}
+
+/// Keypoint j of B lies within `band_px` of the epipolar line of keypoint i of A.
+struct EpipolarBand {
+    /// `F x_a` per keypoint of A, scaled so that `l0² + l1² = 1` (distance in pixels).
+    lines: Vec<[f32; 3]>,
+    points_b: Vec<[f32; 2]>,
+    band_px: f32,
+}
+
+impl EpipolarBand {
+    fn new(a: &Features, b: &Features, f: &Matrix3<f64>, band_px: f64) -> Self {
+        let lines = a
+            .keypoints
+            .iter()
+            .map(|k| epipolar_line(f, k.x as f64, k.y as f64))
+            .collect();
+        let points_b = b.keypoints.iter().map(|k| [k.x, k.y]).collect();
+        Self {
+            lines,
+            points_b,
+            band_px: band_px as f32,
+        }
+    }
+}
+
+impl Gate for EpipolarBand {
+    #[inline(always)]
+    fn allows(&self, i: usize, j: usize) -> bool {
+        let (l, p) = (self.lines[i], self.points_b[j]);
+        (l[0] * p[0] + l[1] * p[1] + l[2]).abs() <= self.band_px
+    }
+}
+
+/// The epipolar line `F [x, y, 1]` in B, normalised to pixel distances (zero line if degenerate).
+fn epipolar_line(f: &Matrix3<f64>, x: f64, y: f64) -> [f32; 3] {
+    let l = f * nalgebra::Vector3::new(x, y, 1.0);
+    let n = (l.x * l.x + l.y * l.y).sqrt();
+    if n < 1e-12 {
+        return [0.0, 0.0, f32::INFINITY];
+    }
+    [(l.x / n) as f32, (l.y / n) as f32, (l.z / n) as f32]
+}
+
 /// Mutual nearest neighbours + ratio test. Descriptor dimensions must agree (else no matches).
 pub fn match_mutual_nearest(a: &Features, b: &Features, options: &MatchOptions) -> Vec<Match> {
+    match_gated(a, b, options, &Open)
+}
+
+/// Mutual nearest neighbours + ratio test among the keypoints of B within `band_px` of each
+/// A keypoint's epipolar line under the pixel fundamental matrix `f` (`x_b^T F x_a = 0`).
+pub fn match_guided(
+    a: &Features,
+    b: &Features,
+    f: &Matrix3<f64>,
+    band_px: f64,
+    options: &MatchOptions,
+) -> Vec<Match> {
+    match_gated(a, b, options, &EpipolarBand::new(a, b, f, band_px))
+}
+
+/// The band for [`match_guided`]: [`BAND_PER_MEDIAN`] times the median distance of `matches`'
+/// B keypoints to their epipolar lines under `f`, clamped to [`MIN_BAND_PX`, `MAX_BAND_PX`].
+pub fn adaptive_band_px(a: &Features, b: &Features, matches: &[Match], f: &Matrix3<f64>) -> f64 {
+    let mut distances: Vec<f64> = matches
+        .iter()
+        .map(|m| {
+            let (ka, kb) = (&a.keypoints[m.a as usize], &b.keypoints[m.b as usize]);
+            let l = epipolar_line(f, ka.x as f64, ka.y as f64);
+            (l[0] as f64 * kb.x as f64 + l[1] as f64 * kb.y as f64 + l[2] as f64).abs()
+        })
+        .filter(|d| d.is_finite())
+        .collect();
+    if distances.is_empty() {
+        return MAX_BAND_PX;
+    }
+    let mid = distances.len() / 2;
+    let (_, median, _) = distances.select_nth_unstable_by(mid, f64::total_cmp);
+    (BAND_PER_MEDIAN * *median).clamp(MIN_BAND_PX, MAX_BAND_PX)
+}
+
+fn match_gated<G: Gate>(
+    a: &Features,
+    b: &Features,
+    options: &MatchOptions,
+    gate: &G,
+) -> Vec<Match> {
     let (n_a, n_b, d) = (a.len(), b.len(), a.descriptor_dim);
     if n_a == 0 || n_b < 2 || d == 0 || d != b.descriptor_dim {
         return Vec::new();
@@ -61,6 +177,9 @@ pub fn match_mutual_nearest(a: &Features, b: &Features, options: &MatchOptions) 
             let row = &sims[r * n_b..(r + 1) * n_b];
             let (mut i1, mut s1, mut s2) = (0usize, f32::NEG_INFINITY, f32::NEG_INFINITY);
             for (j, &s) in row.iter().enumerate() {
+                if !gate.allows(start + r, j) {
+                    continue;
+                }
                 if s > s1 {
                     s2 = s1;
                     s1 = s;
@@ -81,6 +200,9 @@ pub fn match_mutual_nearest(a: &Features, b: &Features, options: &MatchOptions) 
         .iter()
         .enumerate()
         .filter_map(|(i, &(j, s1, s2))| {
+            if j == u32::MAX || s1 == f32::NEG_INFINITY {
+                return None; // every B keypoint was gated out
+            }
             let (d1, d2) = (distance(s1), distance(s2));
             let passes_ratio = d1 < options.ratio * d2 || options.ratio >= 1.0;
             let mutual = !options.mutual || best_a_for_b[j as usize].0 == i as u32;
@@ -165,7 +287,7 @@ mod tests {
         assert!(match_mutual_nearest(&a, &b, &MatchOptions::default()).is_empty());
         let no_ratio = MatchOptions {
             ratio: 1.0,
-            mutual: true,
+            ..Default::default()
         };
         assert_eq!(match_mutual_nearest(&a, &b, &no_ratio).len(), 1);
     }
@@ -177,13 +299,76 @@ mod tests {
         let b = features(&[unit(0.0), unit(120.0)]);
         let opts = MatchOptions {
             ratio: 1.0,
-            mutual: true,
+            ..Default::default()
         };
         let m = match_mutual_nearest(&a, &b, &opts);
         assert_eq!(
             m.iter().map(|m| (m.a, m.b)).collect::<Vec<_>>(),
             vec![(1, 0)]
         );
+    }
+
+    /// Features with descriptors at the given keypoint positions.
+    fn placed(points: &[(f32, f32)], descs: &[[f32; 2]]) -> Features {
+        let mut f = features(descs);
+        for (k, &(x, y)) in f.keypoints.iter_mut().zip(points) {
+            (k.x, k.y) = (x, y);
+        }
+        f
+    }
+
+    /// Pure sideways translation: `F = [t]x` with t = (1, 0, 0) and K = I, so epipolar lines are
+    /// the rows y = const (`x_b^T F x_a = y_a - y_b` up to sign).
+    fn horizontal_f() -> Matrix3<f64> {
+        Matrix3::new(0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0)
+    }
+
+    #[test]
+    fn guided_matching_resolves_what_the_ratio_test_rejects() {
+        // A's keypoint at row 10 has two near-identical partners in B: one on its epipolar line
+        // (row 11), one far off it (row 80). Unguided the ratio test drops it; guided it matches
+        // the one on the line.
+        let a = placed(&[(50.0, 10.0)], &[unit(0.0)]);
+        let b = placed(&[(20.0, 80.0), (60.0, 11.0)], &[unit(1.0), unit(-1.1)]);
+        assert!(match_mutual_nearest(&a, &b, &MatchOptions::default()).is_empty());
+        let m = match_guided(&a, &b, &horizontal_f(), 5.0, &MatchOptions::default());
+        assert_eq!(
+            m.iter().map(|m| (m.a, m.b)).collect::<Vec<_>>(),
+            vec![(0, 1)]
+        );
+        // Nothing within the band: no match rather than the off-line one.
+        let a_off = placed(&[(50.0, 40.0)], &[unit(0.0)]);
+        assert!(
+            match_guided(&a_off, &b, &horizontal_f(), 5.0, &MatchOptions::default()).is_empty()
+        );
+    }
+
+    #[test]
+    fn adaptive_band_scales_with_the_prior_error_and_is_clamped() {
+        let a = placed(
+            &[(0.0, 10.0), (5.0, 20.0), (9.0, 30.0)],
+            &[unit(0.0), unit(90.0), unit(180.0)],
+        );
+        let b = placed(
+            &[(0.0, 12.0), (5.0, 25.0), (9.0, 40.0)],
+            &[unit(0.0), unit(90.0), unit(180.0)],
+        );
+        let matches: Vec<Match> = (0..3)
+            .map(|i| Match {
+                a: i,
+                b: i,
+                distance: 0.0,
+            })
+            .collect();
+        // Line distances 2, 5, 10 px: median 5 -> band 15 px.
+        let band = adaptive_band_px(&a, &b, &matches, &horizontal_f());
+        assert!((band - BAND_PER_MEDIAN * 5.0).abs() < 1e-4, "{band}");
+        // Exact matches (distance 0) still get the narrowest band.
+        assert_eq!(
+            adaptive_band_px(&a, &a, &matches, &horizontal_f()),
+            MIN_BAND_PX
+        );
+        assert_eq!(adaptive_band_px(&a, &b, &[], &horizontal_f()), MAX_BAND_PX);
     }
 
     #[test]
@@ -205,7 +390,7 @@ mod tests {
             &b,
             &MatchOptions {
                 ratio: 1.0,
-                mutual: true,
+                ..Default::default()
             },
         );
         assert_eq!(m.len(), n);

@@ -290,9 +290,13 @@ impl Pipeline {
             .prior
             .as_mut()
             .map(|p| timings.time("regressor", || p.regress(a, b, k_a, k_b)));
+        let prior_pose = match &prior {
+            Some(Ok(pose)) => Some(*pose),
+            _ => None,
+        };
         let mut out = match self.config.mode {
             Mode::Regressor => PairEstimate::default(),
-            _ => estimate::estimate_pair(&self.config, a, b, k_a, k_b),
+            _ => estimate::estimate_pair(&self.config, a, b, k_a, k_b, prior_pose.as_ref()),
         };
         match prior {
             Some(Ok(pose)) => out.prior = Some(pose),

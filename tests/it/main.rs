@@ -4,6 +4,7 @@ mod api;
 mod cli;
 mod eval;
 mod learned;
+mod regressor;
 mod store;
 mod support;
 mod synth;

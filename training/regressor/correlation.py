@@ -9,6 +9,7 @@ rays, so one network serves any focal length and the prior is not tied to KITTI'
 """
 
 import numpy as np
+import torch
 
 CELL = 8
 CELL_CENTRE_PX = 3.5
@@ -22,22 +23,38 @@ def normalized_cell_centres(h: int, w: int, K: np.ndarray) -> np.ndarray:
     return np.stack([np.broadcast_to(xs[None, :], (h, w)), np.broadcast_to(ys[:, None], (h, w))]).astype(np.float32)
 
 
-def correlation_map(desc_a: np.ndarray, desc_b: np.ndarray, cells_a: np.ndarray, cells_b: np.ndarray) -> np.ndarray:
-    """S_c of two (C, h, w) maps; `cells_*` from `normalized_cell_centres` with each frame's K."""
+def _best(rows: torch.Tensor, cols: torch.Tensor):
+    """For each row of `rows` (n, C): the best-correlated row of `cols` (m, C) and its dot."""
+    key = (rows.shape[0], cols.shape[0])
+    buf = _BUFFERS.get(key)
+    if buf is None:
+        # One reused product buffer per size: a fresh 15 MB product per pair fragmented the heap
+        # (glibc kept every one of them: +14 MB per pair).
+        buf = _BUFFERS[key] = torch.empty(key)
+    torch.matmul(rows, cols.T, out=buf)
+    r, best = buf.max(dim=1)
+    return r.numpy(), best.numpy()
+
+
+def correlation_maps(desc_a: np.ndarray, desc_b: np.ndarray, cells_a: np.ndarray, cells_b: np.ndarray):
+    """S_c of A against B and of B against A; maps (C, h, w) each, `cells_*` from
+    `normalized_cell_centres` with each frame's K. (Two products: a column argmax over the one
+    product is slower than a second product here.)"""
     c, h, w = desc_a.shape
     cb, hb, wb = desc_b.shape
-    a = np.ascontiguousarray(desc_a.reshape(c, h * w).T, dtype=np.float32)
-    b = np.ascontiguousarray(desc_b.reshape(cb, hb * wb), dtype=np.float32)
-    # One reused product buffer per size: a fresh 15 MB array per pair fragmented the heap
-    # (glibc kept every one of them: +14 MB per pair).
-    buf = _BUFFERS.get((h * w, hb * wb))
-    if buf is None:
-        buf = _BUFFERS[(h * w, hb * wb)] = np.empty((h * w, hb * wb), np.float32)
-    np.matmul(a, b, out=buf)
-    best = buf.argmax(axis=1)
-    r = buf[np.arange(h * w), best]
-    out = np.empty((5, h * w), np.float32)
-    out[0:2] = cells_a.reshape(2, h * w)
-    out[2:4] = cells_b.reshape(2, hb * wb)[:, best]
-    out[4] = r
-    return out.reshape(5, h, w)
+    na, nb = h * w, hb * wb
+    a = torch.from_numpy(np.ascontiguousarray(desc_a.reshape(c, na).T, dtype=np.float32))
+    b = torch.from_numpy(np.ascontiguousarray(desc_b.reshape(cb, nb).T, dtype=np.float32))
+    flat_a, flat_b = cells_a.reshape(2, na), cells_b.reshape(2, nb)
+    r_ab, best_b = _best(a, b)
+    r_ba, best_a = _best(b, a)
+    ab = np.empty((5, na), np.float32)
+    ab[0:2], ab[2:4], ab[4] = flat_a, flat_b[:, best_b], r_ab
+    ba = np.empty((5, nb), np.float32)
+    ba[0:2], ba[2:4], ba[4] = flat_b, flat_a[:, best_a], r_ba
+    return ab.reshape(5, h, w), ba.reshape(5, hb, wb)
+
+
+def correlation_map(desc_a: np.ndarray, desc_b: np.ndarray, cells_a: np.ndarray, cells_b: np.ndarray) -> np.ndarray:
+    """S_c of A against B alone."""
+    return correlation_maps(desc_a, desc_b, cells_a, cells_b)[0]

@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from extractor.data import degrade, repo_root, data_root
-from .correlation import correlation_map, normalized_cell_centres
+from .correlation import correlation_maps, normalized_cell_centres
 from .geometry import quat_from_rotation, read_poses, relative_pose
 
 GAPS = np.arange(5, 14)
@@ -150,10 +150,11 @@ def segment_pairs(extractor, seq_dir: str, idx: int) -> dict:
             j = i + int(g)
             if j >= len(poses):
                 continue
-            for a_idx, b_idx in ((i, j), (j, i)):
-                R, t = relative_pose(poses[a_idx], poses[b_idx])
-                for deg, maps in ((0, clean), (1, degraded)):
-                    out["corr"].append(correlation_map(maps[a_idx], maps[b_idx], cells, cells).astype(np.float16))
+            for deg, maps in ((0, clean), (1, degraded)):
+                both = correlation_maps(maps[i], maps[j], cells, cells)
+                for corr, (a_idx, b_idx) in zip(both, ((i, j), (j, i))):
+                    R, t = relative_pose(poses[a_idx], poses[b_idx])
+                    out["corr"].append(corr.astype(np.float16))
                     out["quat"].append(quat_from_rotation(R))
                     out["trans"].append(t / max(np.linalg.norm(t), 1e-9))
                     out["gap"].append(int(g))
