@@ -5,6 +5,7 @@ mod cli;
 mod dashboard;
 mod eval;
 mod learned;
+mod regressor;
 mod store;
 mod support;
 mod synth;
