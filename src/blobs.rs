@@ -153,6 +153,7 @@ impl Blobs {
             let mut file = std::fs::File::create_new(&temp).map_err(io("create", &temp))?;
             file.write_all(bytes).map_err(io("write", &temp))?;
             file.sync_all().map_err(io("fsync", &temp))?;
+            crate::failpoint::point("blob:temp_written");
             rename_into_place(&temp, &self.path(key))
         })();
         if result.is_err() {

@@ -23,6 +23,22 @@ pub const DEFAULT_DECODE_TIMEOUT_SECS: u64 = 600;
 pub const DEFAULT_MAX_FRAMES: usize = 5000;
 /// How long a shutting-down worker lets in-flight tasks finish before releasing their leases.
 pub const DEFAULT_SHUTDOWN_GRACE_SECS: u64 = 30;
+/// Widest and tallest frame accepted (8K UHD); larger frames fail the job before decoding.
+pub const DEFAULT_MAX_FRAME_WIDTH: u32 = 7680;
+pub const DEFAULT_MAX_FRAME_HEIGHT: u32 = 4320;
+/// Longest video accepted, seconds (as ffprobe reports it).
+pub const DEFAULT_MAX_CLIP_SECS: u64 = 3600;
+/// Address-space limit of each ffmpeg/ffprobe child, MiB (its threads' stacks count too).
+pub const DEFAULT_DECODE_MEMORY_MIB: u64 = 4096;
+/// Temp files and unreferenced clip directories older than this are deleted at start, seconds
+/// (older than any upload in flight on another API process sharing the blob directory).
+pub const DEFAULT_ORPHAN_MIN_AGE_SECS: u64 = 3600;
+/// Longest time to answer a request other than an upload, seconds.
+pub const DEFAULT_REQUEST_TIMEOUT_SECS: u64 = 30;
+/// Longest time to receive and store one upload, seconds.
+pub const DEFAULT_UPLOAD_TIMEOUT_SECS: u64 = 3600;
+/// Uploads one API key may have in flight at once.
+pub const DEFAULT_MAX_UPLOADS_PER_KEY: usize = 4;
 
 /// Errors found while validating flags; each names the flag.
 #[derive(Debug, thiserror::Error)]
@@ -68,6 +84,21 @@ pub struct WorkerArgs {
     /// Seconds in-flight tasks may run on after SIGTERM/SIGINT before their leases are released.
     #[arg(long, default_value_t = DEFAULT_SHUTDOWN_GRACE_SECS)]
     pub shutdown_grace_secs: u64,
+    /// Widest frame accepted, pixels.
+    #[arg(long, default_value_t = DEFAULT_MAX_FRAME_WIDTH)]
+    pub max_frame_width: u32,
+    /// Tallest frame accepted, pixels.
+    #[arg(long, default_value_t = DEFAULT_MAX_FRAME_HEIGHT)]
+    pub max_frame_height: u32,
+    /// Longest video accepted, seconds.
+    #[arg(long, default_value_t = DEFAULT_MAX_CLIP_SECS)]
+    pub max_clip_secs: u64,
+    /// Address-space limit of each ffmpeg child, MiB.
+    #[arg(long, default_value_t = DEFAULT_DECODE_MEMORY_MIB)]
+    pub decode_memory_mib: u64,
+    /// At start, delete temp files and unreferenced clip directories older than this, seconds.
+    #[arg(long, default_value_t = DEFAULT_ORPHAN_MIN_AGE_SECS)]
+    pub orphan_min_age_secs: u64,
 }
 
 /// `dashpose serve` flags.
@@ -79,6 +110,15 @@ pub struct ServeArgs {
     /// Largest accepted upload, MiB.
     #[arg(long, default_value_t = DEFAULT_MAX_UPLOAD_MIB)]
     pub max_upload_mib: u64,
+    /// Seconds to answer any request but an upload (then 408).
+    #[arg(long, default_value_t = DEFAULT_REQUEST_TIMEOUT_SECS)]
+    pub request_timeout_secs: u64,
+    /// Seconds to receive and store one upload (then 408).
+    #[arg(long, default_value_t = DEFAULT_UPLOAD_TIMEOUT_SECS)]
+    pub upload_timeout_secs: u64,
+    /// Uploads one API key may stream at the same time (then 429).
+    #[arg(long, default_value_t = DEFAULT_MAX_UPLOADS_PER_KEY)]
+    pub max_uploads_per_key: usize,
     #[command(flatten)]
     pub store: StoreArgs,
     #[command(flatten)]
@@ -171,6 +211,11 @@ pub struct WorkerSettings {
     pub decode_timeout: Duration,
     pub max_frames: usize,
     pub shutdown_grace: Duration,
+    pub max_frame_width: u32,
+    pub max_frame_height: u32,
+    pub max_clip: Duration,
+    pub decode_memory_bytes: u64,
+    pub orphan_min_age: Duration,
 }
 
 impl WorkerSettings {
@@ -185,6 +230,9 @@ impl WorkerSettings {
 pub struct ServeSettings {
     pub listen: SocketAddr,
     pub max_upload_bytes: u64,
+    pub request_timeout: Duration,
+    pub upload_timeout: Duration,
+    pub max_uploads_per_key: usize,
     pub store: StoreSettings,
     pub worker: WorkerSettings,
 }
@@ -216,6 +264,10 @@ impl WorkerArgs {
         for (flag, value) in [
             ("decode-timeout-secs", self.decode_timeout_secs),
             ("max-frames", self.max_frames as u64),
+            ("max-frame-width", u64::from(self.max_frame_width)),
+            ("max-frame-height", u64::from(self.max_frame_height)),
+            ("max-clip-secs", self.max_clip_secs),
+            ("decode-memory-mib", self.decode_memory_mib),
         ] {
             if value == 0 {
                 return Err(ConfigError::TooSmall {
@@ -231,6 +283,11 @@ impl WorkerArgs {
             decode_timeout: Duration::from_secs(self.decode_timeout_secs),
             max_frames: self.max_frames,
             shutdown_grace: Duration::from_secs(self.shutdown_grace_secs),
+            max_frame_width: self.max_frame_width,
+            max_frame_height: self.max_frame_height,
+            max_clip: Duration::from_secs(self.max_clip_secs),
+            decode_memory_bytes: self.decode_memory_mib.saturating_mul(1 << 20),
+            orphan_min_age: Duration::from_secs(self.orphan_min_age_secs),
         })
     }
 }
@@ -240,16 +297,26 @@ impl ServeArgs {
         let listen = self.listen.parse().map_err(|_| ConfigError::Listen {
             value: self.listen.clone(),
         })?;
-        if self.max_upload_mib == 0 {
-            return Err(ConfigError::TooSmall {
-                flag: "max-upload-mib",
-                min: 1,
-                value: 0,
-            });
+        for (flag, value) in [
+            ("max-upload-mib", self.max_upload_mib),
+            ("request-timeout-secs", self.request_timeout_secs),
+            ("upload-timeout-secs", self.upload_timeout_secs),
+            ("max-uploads-per-key", self.max_uploads_per_key as u64),
+        ] {
+            if value == 0 {
+                return Err(ConfigError::TooSmall {
+                    flag,
+                    min: 1,
+                    value,
+                });
+            }
         }
         Ok(ServeSettings {
             listen,
             max_upload_bytes: self.max_upload_mib.saturating_mul(1 << 20),
+            request_timeout: Duration::from_secs(self.request_timeout_secs),
+            upload_timeout: Duration::from_secs(self.upload_timeout_secs),
+            max_uploads_per_key: self.max_uploads_per_key,
             store: self.store.validate()?,
             worker: self.worker.validate()?,
         })

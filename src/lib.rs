@@ -19,6 +19,8 @@ pub mod dataset;
 pub mod domain;
 /// `dashpose eval`: pair files → pipeline modes → AUC tables.
 pub mod eval;
+/// Deterministic crash points (`DASHPOSE_CRASH_AT`) for the crash suite; no-ops otherwise.
+pub mod failpoint;
 /// Two-view geometry: minimal solvers, Sampson distance, RANSAC, pose errors, AUC. nalgebra only.
 pub mod geometry;
 /// Synchronous compute: frame decoding, feature extraction, matching, pair estimation.

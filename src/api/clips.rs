@@ -4,7 +4,12 @@
 //! transaction. Until that transaction commits every file is guarded by a [`crate::blobs::StoredBlob`] or
 //! [`TempBlob`] that deletes it when dropped, so a failure at any step leaves nothing behind; a
 //! retried upload with the same `Idempotency-Key` answers the first clip and job and keeps none
-//! of its own files.
+//! of its own files; the same key with different parts (a fingerprint of every part, hashed while
+//! streaming) is `422 idempotency_key_reused`.
+//!
+//! Needs an API key ([`Caller`]): the clip and its job belong to the key's fleet, and the
+//! idempotency key is per fleet. One key may have only so many uploads in flight
+//! ([`super::limits::UploadSlots`]).
 
 use axum::extract::multipart::{Field, MultipartError, MultipartRejection};
 use axum::extract::{Multipart, State};
@@ -13,6 +18,9 @@ use axum::response::{IntoResponse, Response};
 use axum::Json;
 use utoipa::ToSchema;
 
+use sha2::{Digest, Sha256};
+
+use super::auth::Caller;
 use super::error::{ApiError, ErrorBody, ErrorCode};
 use super::metadata::{validate_metadata, ClipMetadata};
 use super::views::CreatedView;
@@ -73,14 +81,38 @@ fn idempotency_key(headers: &HeaderMap) -> Result<Option<String>, ApiError> {
     Ok(Some(key.to_string()))
 }
 
-/// Streams a part into a temp blob; the body limit layer bounds the total.
-async fn stream_to_temp(mut field: Field<'_>, blobs: &Blobs) -> Result<TempBlob, ApiError> {
+/// Streams a part into a temp blob, hashing it on the way; the body limit layer bounds the total.
+async fn stream_to_temp(
+    mut field: Field<'_>,
+    blobs: &Blobs,
+) -> Result<(TempBlob, [u8; 32]), ApiError> {
     let mut temp = blobs.create_temp().await.map_err(ApiError::internal)?;
+    let mut sha = Sha256::new();
     while let Some(chunk) = field.chunk().await.map_err(multipart_error)? {
+        sha.update(&chunk);
         temp.write(&chunk).await.map_err(ApiError::internal)?;
     }
     temp.flush().await.map_err(ApiError::internal)?;
-    Ok(temp)
+    Ok((temp, sha.finalize().into()))
+}
+
+/// The fingerprint an idempotent retry must match: every part, by name, in a fixed order.
+fn request_fingerprint(parts: &Parts) -> String {
+    let mut sha = Sha256::new();
+    if let Some((name, _)) = &parts.clip {
+        sha.update(name.as_bytes());
+        sha.update(parts.clip_sha256);
+    }
+    for (name, bytes) in [
+        ("metadata", &parts.metadata),
+        ("ground_truth", &parts.ground_truth),
+    ] {
+        if let Some(bytes) = bytes {
+            sha.update(name.as_bytes());
+            sha.update(Sha256::digest(bytes));
+        }
+    }
+    crate::domain::tenancy::hex(&sha.finalize())
 }
 
 /// Reads a small part whole, refusing more than `limit` bytes.
@@ -103,6 +135,7 @@ async fn read_small(mut field: Field<'_>, name: &str, limit: usize) -> Result<Ve
 struct Parts {
     /// `video` or `frames`, and the file.
     clip: Option<(&'static str, TempBlob)>,
+    clip_sha256: [u8; 32],
     metadata: Option<Vec<u8>>,
     ground_truth: Option<Vec<u8>>,
 }
@@ -131,7 +164,9 @@ async fn read_parts(mut multipart: Multipart, blobs: &Blobs) -> Result<Parts, Ap
                         format!("only one of video and frames may be sent (got {first} already)"),
                     ));
                 }
-                parts.clip = Some((part, stream_to_temp(field, blobs).await?));
+                let (temp, sha) = stream_to_temp(field, blobs).await?;
+                parts.clip = Some((part, temp));
+                parts.clip_sha256 = sha;
             }
             "metadata" if parts.metadata.is_none() => {
                 parts.metadata = Some(read_small(field, part, MAX_METADATA_BYTES).await?);
@@ -158,12 +193,19 @@ fn blocking_failed(e: tokio::task::JoinError) -> ApiError {
         (status = 202, body = CreatedView, description = "stored; `Location` is the job",
             headers(("Location" = String, description = "/jobs/{job_id}"))),
         (status = 400, body = ErrorBody, description = "a missing or invalid part or field, named in `message`"),
-        (status = 413, body = ErrorBody), (status = 415, body = ErrorBody)))]
+        (status = 401, body = ErrorBody, description = "no API key, or an unknown or revoked one"),
+        (status = 408, body = ErrorBody, description = "the upload took longer than the upload timeout"),
+        (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
+        (status = 422, body = ErrorBody, description = "the Idempotency-Key was used for different content"),
+        (status = 429, body = ErrorBody, description = "this key has the most uploads in flight it may")))]
 pub async fn create_clip(
     State(state): State<AppState>,
+    caller: Caller,
     headers: HeaderMap,
     multipart: Result<Multipart, MultipartRejection>,
 ) -> Result<Response, ApiError> {
+    // Held until the response is ready; dropped (slot freed) on every early return.
+    let _slot = state.uploads.try_acquire(caller.key_id)?;
     let idempotency_key = idempotency_key(&headers)?;
     let multipart = multipart.map_err(|e| {
         ApiError::new(
@@ -172,6 +214,7 @@ pub async fn create_clip(
         )
     })?;
     let parts = read_parts(multipart, &state.blobs).await?;
+    let request_sha256 = request_fingerprint(&parts);
     let metadata = parts
         .metadata
         .ok_or_else(|| ApiError::missing("metadata", "a JSON part with intrinsics"))?;
@@ -281,14 +324,16 @@ pub async fn create_clip(
     }
     let new_clip = NewClip {
         id: clip_id,
-        fleet: None,
+        fleet: caller.fleet(),
         vehicle_id: valid.vehicle_id,
         captured_at: valid.captured_at,
         metadata: serde_json::to_value(&valid.spec).map_err(ApiError::internal)?,
         blob_path: BlobKey::clip_dir(clip_id).to_string(),
         frame_count,
         idempotency_key,
+        request_sha256: Some(request_sha256),
     };
+    crate::failpoint::point("upload:persisted");
     let created = state
         .store
         .create_clip_job(&new_clip, serde_json::json!({}), DEFAULT_MAX_ATTEMPTS)

@@ -21,6 +21,9 @@ pub enum ErrorCode {
     MissingField,
     /// A part or field has a bad value; the message names it and says what is allowed.
     InvalidField,
+    /// No API key, an unknown one, or a revoked one.
+    Unauthorized,
+    /// Unknown id, or an id that belongs to another fleet (indistinguishable on purpose).
     NotFound,
     /// The resource is in a state that does not allow the operation (retry a running job).
     Conflict,
@@ -28,6 +31,12 @@ pub enum ErrorCode {
     NotReady,
     PayloadTooLarge,
     UnsupportedMediaType,
+    /// The `Idempotency-Key` was used before for an upload with different content.
+    IdempotencyKeyReused,
+    /// This API key has as many uploads in flight as it may; retry when one has finished.
+    TooManyRequests,
+    /// The request took longer than the server allows (slow upload, slow client).
+    RequestTimeout,
     /// The database is busy or unreachable; retrying later may succeed.
     Unavailable,
     Internal,
@@ -40,10 +49,14 @@ impl ErrorCode {
             ErrorCode::BadRequest | ErrorCode::MissingField | ErrorCode::InvalidField => {
                 StatusCode::BAD_REQUEST
             }
+            ErrorCode::Unauthorized => StatusCode::UNAUTHORIZED,
             ErrorCode::NotFound => StatusCode::NOT_FOUND,
             ErrorCode::Conflict | ErrorCode::NotReady => StatusCode::CONFLICT,
             ErrorCode::PayloadTooLarge => StatusCode::PAYLOAD_TOO_LARGE,
             ErrorCode::UnsupportedMediaType => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            ErrorCode::IdempotencyKeyReused => StatusCode::UNPROCESSABLE_ENTITY,
+            ErrorCode::TooManyRequests => StatusCode::TOO_MANY_REQUESTS,
+            ErrorCode::RequestTimeout => StatusCode::REQUEST_TIMEOUT,
             ErrorCode::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
             ErrorCode::Internal => StatusCode::INTERNAL_SERVER_ERROR,
         }
@@ -99,6 +112,9 @@ impl From<StoreError> for ApiError {
     fn from(err: StoreError) -> Self {
         match &err {
             StoreError::NotFound { what, id } => ApiError::not_found(what, id),
+            StoreError::IdempotencyMismatch { .. } => {
+                ApiError::new(ErrorCode::IdempotencyKeyReused, err.to_string())
+            }
             StoreError::InvalidTransition { .. } => {
                 ApiError::new(ErrorCode::Conflict, err.to_string())
             }

@@ -13,6 +13,7 @@ use futures::Stream;
 use serde::Deserialize;
 use utoipa::IntoParams;
 
+use super::auth::Caller;
 use super::error::{ApiError, ErrorBody, ErrorCode};
 use super::views::*;
 use super::AppState;
@@ -29,20 +30,21 @@ fn job_id(id: &str) -> Result<JobId, ApiError> {
     id.parse().map_err(|e| ApiError::invalid("job id", e))
 }
 
-async fn load_job(state: &AppState, id: &str) -> Result<Job, ApiError> {
+/// The job if it exists *and* the caller's scope covers it; another fleet's job is a 404.
+async fn load_job(state: &AppState, caller: &Caller, id: &str) -> Result<Job, ApiError> {
     let id = job_id(id)?;
     state
         .store
-        .get_job(id)
+        .get_job(&caller.scope, id)
         .await?
         .ok_or_else(|| ApiError::not_found("job", id))
 }
 
-async fn job_view(state: &AppState, job: &Job) -> Result<JobView, ApiError> {
+async fn job_view(state: &AppState, caller: &Caller, job: &Job) -> Result<JobView, ApiError> {
     let tasks = if job.timings.is_some() {
         Vec::new()
     } else {
-        state.store.list_tasks(job.id).await?
+        state.store.list_tasks(&caller.scope, job.id).await?
     };
     Ok(JobView::new(job, &tasks))
 }
@@ -72,6 +74,7 @@ pub struct JobListQuery {
     responses((status = 200, body = JobPage), (status = 400, body = ErrorBody)))]
 pub async fn list_jobs(
     State(state): State<AppState>,
+    caller: Caller,
     Query(q): Query<JobListQuery>,
 ) -> Result<Json<JobPage>, ApiError> {
     let limit = q.limit.unwrap_or(DEFAULT_PAGE);
@@ -91,13 +94,13 @@ pub async fn list_jobs(
             .transpose()?,
         limit,
     };
-    let jobs = state.store.list_jobs(&filter).await?;
+    let jobs = state.store.list_jobs(&caller.scope, &filter).await?;
     let next_cursor = (jobs.len() as u32 == limit)
         .then(|| jobs.last().map(|j| j.id.to_string()))
         .flatten();
     let mut views = Vec::with_capacity(jobs.len());
     for job in &jobs {
-        views.push(job_view(&state, job).await?);
+        views.push(job_view(&state, &caller, job).await?);
     }
     Ok(Json(JobPage {
         jobs: views,
@@ -110,10 +113,11 @@ pub async fn list_jobs(
     responses((status = 200, body = JobView), (status = 404, body = ErrorBody)))]
 pub async fn get_job(
     State(state): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Result<Json<JobView>, ApiError> {
-    let job = load_job(&state, &id).await?;
-    Ok(Json(job_view(&state, &job).await?))
+    let job = load_job(&state, &caller, &id).await?;
+    Ok(Json(job_view(&state, &caller, &job).await?))
 }
 
 /// Poses of every estimated pair, and the chained per-frame trajectory once finalized.
@@ -121,10 +125,11 @@ pub async fn get_job(
     responses((status = 200, body = PosesView), (status = 404, body = ErrorBody)))]
 pub async fn get_job_poses(
     State(state): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Result<Json<PosesView>, ApiError> {
-    let job = load_job(&state, &id).await?;
-    let rows = state.store.pair_results(job.id).await?;
+    let job = load_job(&state, &caller, &id).await?;
+    let rows = state.store.pair_results(&caller.scope, job.id).await?;
     let mut pairs = Vec::with_capacity(rows.len());
     for row in &rows {
         let record: PairRecord = decode("pair result", &row.result)?;
@@ -158,13 +163,14 @@ pub struct MatchesQuery {
     responses((status = 200, body = MatchesView), (status = 404, body = ErrorBody)))]
 pub async fn get_job_matches(
     State(state): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
     Query(q): Query<MatchesQuery>,
 ) -> Result<Json<MatchesView>, ApiError> {
-    let job = load_job(&state, &id).await?;
+    let job = load_job(&state, &caller, &id).await?;
     let row = state
         .store
-        .pair_result(job.id, q.pair)
+        .pair_result(&caller.scope, job.id, q.pair)
         .await?
         .ok_or_else(|| ApiError::not_found("pair", format!("{} of job {}", q.pair, job.id)))?;
     let matches = match &row.matches {
@@ -181,9 +187,10 @@ pub async fn get_job_matches(
         (status = 409, body = ErrorBody, description = "the job has not finished")))]
 pub async fn get_job_metrics(
     State(state): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Result<Json<MetricsView>, ApiError> {
-    let job = load_job(&state, &id).await?;
+    let job = load_job(&state, &caller, &id).await?;
     match &job.metrics {
         Some(m) => Ok(Json(decode::<MetricsRecord>("metrics", m)?.into())),
         None if !job.status.is_final() => Err(ApiError::new(
@@ -210,17 +217,18 @@ pub async fn get_job_metrics(
         (status = 404, body = ErrorBody)))]
 pub async fn get_job_events(
     State(state): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, ApiError> {
-    let job = load_job(&state, &id).await?;
+    let job = load_job(&state, &caller, &id).await?;
     // (state, last seen updated_at, finished)
-    let init = (state, job.id, None, false);
-    let stream = futures::stream::unfold(init, |(state, id, last, finished)| async move {
+    let init = (state, caller, job.id, None, false);
+    let stream = futures::stream::unfold(init, |(state, caller, id, last, finished)| async move {
         if finished {
             return None;
         }
         loop {
-            let job = match state.store.get_job(id).await {
+            let job = match state.store.get_job(&caller.scope, id).await {
                 Ok(Some(job)) => job,
                 Ok(None) => return None,
                 Err(err) => {
@@ -233,7 +241,7 @@ pub async fn get_job_events(
                 tokio::time::sleep(EVENTS_POLL).await;
                 continue;
             }
-            let view = match job_view(&state, &job).await {
+            let view = match job_view(&state, &caller, &job).await {
                 Ok(v) => v,
                 Err(_) => return None,
             };
@@ -243,7 +251,10 @@ pub async fn get_job_events(
                 Ok(event) => event,
                 Err(_) => Event::default().event("progress"),
             };
-            return Some((Ok(event), (state, id, Some(job.updated_at), finished)));
+            return Some((
+                Ok(event),
+                (state, caller, id, Some(job.updated_at), finished),
+            ));
         }
     });
     let with_end = futures::StreamExt::chain(
@@ -258,10 +269,11 @@ pub async fn get_job_events(
     responses((status = 200, body = JobView), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
 pub async fn cancel_job(
     State(state): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Result<Json<JobView>, ApiError> {
-    let job = state.store.cancel_job(job_id(&id)?).await?;
-    Ok(Json(job_view(&state, &job).await?))
+    let job = state.store.cancel_job(&caller.scope, job_id(&id)?).await?;
+    Ok(Json(job_view(&state, &caller, &job).await?))
 }
 
 /// Requeues a failed or canceled job; finished pairs are kept.
@@ -269,10 +281,14 @@ pub async fn cancel_job(
     responses((status = 202, body = JobView), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
 pub async fn retry_job(
     State(state): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Result<(StatusCode, Json<JobView>), ApiError> {
-    let job = state.store.retry_job(job_id(&id)?).await?;
-    Ok((StatusCode::ACCEPTED, Json(job_view(&state, &job).await?)))
+    let job = state.store.retry_job(&caller.scope, job_id(&id)?).await?;
+    Ok((
+        StatusCode::ACCEPTED,
+        Json(job_view(&state, &caller, &job).await?),
+    ))
 }
 
 /// An uploaded clip and its jobs.
@@ -280,14 +296,15 @@ pub async fn retry_job(
     responses((status = 200, body = ClipView), (status = 404, body = ErrorBody)))]
 pub async fn get_clip(
     State(state): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Result<Json<ClipView>, ApiError> {
     let id: ClipId = id.parse().map_err(|e| ApiError::invalid("clip id", e))?;
     let clip = state
         .store
-        .get_clip(id)
+        .get_clip(&caller.scope, id)
         .await?
         .ok_or_else(|| ApiError::not_found("clip", id))?;
-    let jobs = state.store.jobs_of_clip(id).await?;
+    let jobs = state.store.jobs_of_clip(&caller.scope, id).await?;
     Ok(Json(ClipView::new(&clip, &jobs)))
 }

@@ -5,9 +5,11 @@
 //!
 //! Paths are the ones fleet clients already call, without a version prefix.
 
+pub mod auth;
 pub mod clips;
 pub mod error;
 pub mod jobs;
+pub mod limits;
 pub mod metadata;
 pub mod ops;
 pub mod time;
@@ -34,6 +36,10 @@ pub struct AppState {
     pub max_upload_bytes: u64,
     /// Limits the ingest checks of frame archives apply (the worker applies the same).
     pub decode_limits: DecodeLimits,
+    /// Request timeouts and the per-key upload cap.
+    pub limits: limits::ApiLimits,
+    /// Uploads in flight per API key (see [`limits::UploadSlots`]).
+    pub uploads: Arc<limits::UploadSlots>,
     pub http: Arc<ops::HttpMetrics>,
 }
 
@@ -49,8 +55,19 @@ impl AppState {
             blobs,
             max_upload_bytes,
             decode_limits,
+            limits: limits::ApiLimits::default(),
+            uploads: Arc::new(limits::UploadSlots::new(
+                crate::config::DEFAULT_MAX_UPLOADS_PER_KEY,
+            )),
             http: Arc::default(),
         }
+    }
+
+    /// The same state with other request limits.
+    pub fn with_limits(mut self, limits: limits::ApiLimits) -> Self {
+        self.uploads = Arc::new(limits::UploadSlots::new(limits.max_uploads_per_key));
+        self.limits = limits;
+        self
     }
 }
 
@@ -85,14 +102,21 @@ pub fn openapi_json() -> String {
     out
 }
 
-/// All routes, with the upload body limit on `POST /clips` only.
+/// All routes, with the upload body limit and the upload timeout on `POST /clips` and the request
+/// timeout on every other route. Authentication is per handler: those that take an
+/// [`auth::Caller`] need a key, the operational ones (health, readiness, metrics, docs) do not.
 pub fn router(state: AppState) -> Router {
     let upload_limit = usize::try_from(state.max_upload_bytes).unwrap_or(usize::MAX);
+    let upload = Router::new().route(
+        "/clips",
+        post(clips::create_clip)
+            .layer(DefaultBodyLimit::max(upload_limit))
+            .layer(axum::middleware::from_fn_with_state(
+                state.limits.upload_timeout,
+                limits::timeout_after,
+            )),
+    );
     Router::new()
-        .route(
-            "/clips",
-            post(clips::create_clip).layer(DefaultBodyLimit::max(upload_limit)),
-        )
         .route("/clips/{id}", get(jobs::get_clip))
         .route("/jobs", get(jobs::list_jobs))
         .route("/jobs/{id}", get(jobs::get_job))
@@ -107,6 +131,11 @@ pub fn router(state: AppState) -> Router {
         .route("/metrics", get(ops::metrics))
         .route("/openapi.json", get(ops::openapi_json))
         .route("/docs", get(ops::docs))
+        .route_layer(axum::middleware::from_fn_with_state(
+            state.limits.request_timeout,
+            limits::timeout_after,
+        ))
+        .merge(upload)
         .fallback(ops::not_found)
         .method_not_allowed_fallback(ops::method_not_allowed)
         .layer(axum::middleware::from_fn_with_state(

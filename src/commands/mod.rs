@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand};
 
 mod estimate;
 mod eval;
+mod keys;
 mod migrate;
 mod openapi;
 mod parse;
@@ -46,6 +47,8 @@ pub enum Command {
     Worker(worker::Args),
     /// Apply database migrations and exit.
     Migrate(migrate::Args),
+    /// Create, list and revoke API keys (fleet or back office).
+    Keys(keys::Args),
     /// Print the OpenAPI document.
     Openapi(openapi::Args),
 }
@@ -60,6 +63,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Serve(args) => serve::run(args),
         Command::Worker(args) => worker::run(args),
         Command::Migrate(args) => migrate::run(args),
+        Command::Keys(args) => keys::run(args),
         Command::Openapi(args) => openapi::run(args),
     }
 }

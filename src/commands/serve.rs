@@ -7,6 +7,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use tokio_util::sync::CancellationToken;
 
+use crate::api::limits::ApiLimits;
 use crate::api::{self, AppState};
 use crate::blobs::Blobs;
 use crate::config::{ServeArgs, StoreSettings, WorkerSettings};
@@ -79,7 +80,25 @@ pub(super) fn decode_limits(worker: &WorkerSettings) -> DecodeLimits {
     DecodeLimits {
         max_frames: worker.max_frames,
         timeout: worker.decode_timeout,
+        max_width: worker.max_frame_width,
+        max_height: worker.max_frame_height,
+        max_duration: worker.max_clip,
+        max_memory_bytes: worker.decode_memory_bytes,
         ..DecodeLimits::default()
+    }
+}
+
+/// Deletes what crashed writers left in the blob directory (temp files, clip directories no clip
+/// row names) older than `min_age`. A failure is logged, never fatal: it is housekeeping.
+pub(super) async fn sweep_orphans(store: &Store, blobs: &Blobs, min_age: std::time::Duration) {
+    match crate::queue::sweep_orphans(store, blobs, min_age).await {
+        Ok(report) if report.temp_files + report.clip_dirs > 0 => tracing::info!(
+            temp_files = report.temp_files,
+            clip_dirs = report.clip_dirs,
+            "deleted orphaned blobs"
+        ),
+        Ok(_) => {}
+        Err(error) => tracing::warn!(%error, "orphan sweep failed"),
     }
 }
 
@@ -102,6 +121,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let settings = args.serve.validate()?;
     runtime()?.block_on(async move {
         let (store, blobs) = open_store(&settings.store).await?;
+        sweep_orphans(&store, &blobs, settings.worker.orphan_min_age).await;
         let listener = tokio::net::TcpListener::bind(settings.listen)
             .await
             .with_context(|| format!("cannot listen on {}", settings.listen))?;
@@ -124,7 +144,12 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             blobs,
             settings.max_upload_bytes,
             decode_limits(&settings.worker),
-        );
+        )
+        .with_limits(ApiLimits {
+            request_timeout: settings.request_timeout,
+            upload_timeout: settings.upload_timeout,
+            max_uploads_per_key: settings.max_uploads_per_key,
+        });
         api::serve(listener, state, shutdown.clone().cancelled_owned()).await?;
         // The API has stopped taking requests; let the workers wind down their leases.
         pool.shutdown().await;

@@ -4,7 +4,7 @@
 
 use std::process::ExitCode;
 
-use super::serve::{open_store, runtime, shutdown_on_signal, worker_config};
+use super::serve::{open_store, runtime, shutdown_on_signal, sweep_orphans, worker_config};
 use crate::config::{StoreArgs, WorkerArgs};
 use crate::pipeline::PipelineConfig;
 use crate::worker::{pipeline_factory, WorkerPool};
@@ -23,6 +23,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     worker.workers = worker.workers.max(1);
     runtime()?.block_on(async move {
         let (store, blobs) = open_store(&store_settings).await?;
+        sweep_orphans(&store, &blobs, worker.orphan_min_age).await;
         let shutdown = shutdown_on_signal();
         let pool = WorkerPool::spawn(
             store,

@@ -80,6 +80,11 @@ id_newtype!(
     TaskId,
     "task id"
 );
+id_newtype!(
+    /// Identifies an API key (never the secret token itself).
+    KeyId,
+    "key id"
+);
 
 /// UTC instant as milliseconds since the unix epoch.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
@@ -200,7 +205,7 @@ string_enum!(
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Clip {
     pub id: ClipId,
-    /// Tenant, for later; `None` until fleets authenticate.
+    /// The fleet whose key uploaded the clip; `None` for back-office uploads.
     pub fleet: Option<String>,
     pub vehicle_id: Option<String>,
     pub captured_at: Option<UnixMillis>,
@@ -226,6 +231,8 @@ pub struct JobProgress {
 pub struct Job {
     pub id: JobId,
     pub clip_id: ClipId,
+    /// The clip's fleet, copied onto the job so every scoped read filters one table.
+    pub fleet: Option<String>,
     pub status: JobStatus,
     /// Kind of the task that ran last, `None` before any ran.
     pub stage: Option<TaskKind>,
@@ -319,3 +326,6 @@ mod tests {
 }
 
 pub mod spec;
+pub mod tenancy;
+
+pub use tenancy::{ApiKey, Scope};

@@ -9,6 +9,11 @@
 //! PNG/JPEG magic bytes, and no bigger than the limits — checked against the declared size
 //! *and* while copying, since a declared size can lie. Directory entries are skipped.
 //!
+//! Videos are hostile too: `ffprobe` first checks the stream's resolution and duration against
+//! the limits, then `ffmpeg` decodes; both run as child processes with an address-space limit
+//! (`setrlimit(RLIMIT_AS)` between fork and exec) and are killed when the decode deadline passes,
+//! so a decoder bomb costs one failed job, never the worker.
+//!
 //! Output: `out_dir/000000.png`, `000001.png`, … (`.jpg` for JPEG frames), in order, each with
 //! the index of the source frame it came from (the line of a ground-truth `poses.txt`).
 
@@ -30,6 +35,8 @@ const FFMPEG_STDERR_TAIL: usize = 600;
 const MAGIC_BYTES: usize = 16;
 /// Environment variable that overrides the ffmpeg executable (default: `ffmpeg` on PATH).
 pub const FFMPEG_ENV: &str = "DASHPOSE_FFMPEG";
+/// Environment variable that overrides the ffprobe executable (default: `ffprobe` on PATH).
+pub const FFPROBE_ENV: &str = "DASHPOSE_FFPROBE";
 
 /// What an uploaded clip file is, recognised from its first bytes (never from a client name).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -50,22 +57,35 @@ pub enum Sampling {
     Fps(f64),
 }
 
-/// Bounds on one clip's decoded output.
+/// Bounds on one clip's decoded output and on the decoder processes.
 #[derive(Debug, Clone)]
 pub struct DecodeLimits {
     pub max_frames: usize,
     pub max_frame_bytes: u64,
     pub max_total_bytes: u64,
+    /// Wall clock for probing and decoding one clip; the child is killed after it.
     pub timeout: Duration,
+    /// Largest frame, pixels (checked from the video stream or each frame file's header).
+    pub max_width: u32,
+    pub max_height: u32,
+    /// Longest video, as ffprobe reports it.
+    pub max_duration: Duration,
+    /// Address-space limit of each decoder child process, bytes.
+    pub max_memory_bytes: u64,
 }
 
 impl Default for DecodeLimits {
     fn default() -> Self {
+        use crate::config as c;
         Self {
-            max_frames: 5000,
+            max_frames: c::DEFAULT_MAX_FRAMES,
             max_frame_bytes: DEFAULT_MAX_FRAME_BYTES,
             max_total_bytes: DEFAULT_MAX_ARCHIVE_BYTES,
-            timeout: Duration::from_secs(600),
+            timeout: Duration::from_secs(c::DEFAULT_DECODE_TIMEOUT_SECS),
+            max_width: c::DEFAULT_MAX_FRAME_WIDTH,
+            max_height: c::DEFAULT_MAX_FRAME_HEIGHT,
+            max_duration: Duration::from_secs(c::DEFAULT_MAX_CLIP_SECS),
+            max_memory_bytes: c::DEFAULT_DECODE_MEMORY_MIB << 20,
         }
     }
 }
@@ -117,6 +137,22 @@ pub enum DecodeError {
     Ffmpeg { status: String, stderr: String },
     #[error("decoding took longer than {secs} s and was stopped")]
     Timeout { secs: u64 },
+    #[error("frame {frame} is {width}x{height} pixels; the limit is {max_width}x{max_height}")]
+    FrameTooLarge {
+        frame: usize,
+        width: u32,
+        height: u32,
+        max_width: u32,
+        max_height: u32,
+    },
+    #[error("the video is {secs:.1} s long; the limit is {limit} s")]
+    TooLong { secs: f64, limit: u64 },
+    #[error("the decoder ran out of its {limit_mib} MiB memory limit ({status}): {stderr}")]
+    OutOfMemory {
+        limit_mib: u64,
+        status: String,
+        stderr: String,
+    },
 }
 
 impl DecodeError {
@@ -445,6 +481,7 @@ pub fn extract_archive(
                     &entry.name,
                     limits.max_frame_bytes,
                 )?)?;
+                check_frame_dimensions(&out, k, limits)?;
                 frames.push(FrameFile {
                     path: out,
                     source_index: Some(pos),
@@ -480,6 +517,7 @@ pub fn extract_archive(
                     next.next();
                     let out = frame_path(out_dir, frames.len(), entry.ext);
                     std::fs::rename(tmp, &out).map_err(io_err("rename", &out))?;
+                    check_frame_dimensions(&out, frames.len(), limits)?;
                     frames.push(FrameFile {
                         path: out,
                         source_index: Some(pos),
@@ -508,6 +546,186 @@ fn check_frame_count(count: usize, limits: &DecodeLimits) -> Result<(), DecodeEr
     }
 }
 
+/// Checks a frame file's size from its header (no pixels decoded).
+pub fn check_frame_dimensions(
+    path: &Path,
+    frame: usize,
+    limits: &DecodeLimits,
+) -> Result<(), DecodeError> {
+    let reader = image::ImageReader::open(path)
+        .and_then(|r| r.with_guessed_format())
+        .map_err(io_err("open", path))?;
+    let (width, height) = reader
+        .into_dimensions()
+        .map_err(|_| DecodeError::NotAnImage {
+            entry: format!("frame {frame}"),
+        })?;
+    if width > limits.max_width || height > limits.max_height {
+        return Err(DecodeError::FrameTooLarge {
+            frame,
+            width,
+            height,
+            max_width: limits.max_width,
+            max_height: limits.max_height,
+        });
+    }
+    Ok(())
+}
+
+/// What a decoder child left behind.
+struct ChildOutput {
+    status: std::process::ExitStatus,
+    stdout: Vec<u8>,
+    /// The last [`FFMPEG_STDERR_TAIL`] bytes of its stderr.
+    stderr: String,
+}
+
+/// Runs a decoder child under the memory limit until it exits or `deadline` passes (then it is
+/// killed: [`DecodeError::Timeout`]). stdout and stderr go to files in `scratch`, removed after.
+fn run_limited(
+    mut cmd: Command,
+    name: &str,
+    scratch: &Path,
+    limits: &DecodeLimits,
+    deadline: Instant,
+) -> Result<ChildOutput, DecodeError> {
+    use std::os::unix::process::CommandExt;
+    let out_path = scratch.join(format!("{name}-stdout.log"));
+    let err_path = scratch.join(format!("{name}-stderr.log"));
+    let out = File::create(&out_path).map_err(io_err("create", &out_path))?;
+    let err = File::create(&err_path).map_err(io_err("create", &err_path))?;
+    cmd.stdin(Stdio::null()).stdout(out).stderr(err);
+    let bytes = libc::rlim_t::try_from(limits.max_memory_bytes).unwrap_or(libc::RLIM_INFINITY);
+    // SAFETY: the closure runs in the forked child between fork and exec, where only
+    // async-signal-safe calls are allowed. It calls setrlimit(2) (async-signal-safe), reads a
+    // plain integer it owns, allocates nothing and takes no lock; `last_os_error` only reads errno.
+    unsafe {
+        cmd.pre_exec(move || {
+            let limit = libc::rlimit {
+                rlim_cur: bytes,
+                rlim_max: bytes,
+            };
+            if libc::setrlimit(libc::RLIMIT_AS, &limit) != 0 {
+                return Err(io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    let mut child = cmd.spawn().map_err(DecodeError::FfmpegMissing)?;
+    let status = loop {
+        match child.try_wait().map_err(io_err("wait for", &err_path))? {
+            Some(status) => break status,
+            None if Instant::now() >= deadline => {
+                let _ = child.kill();
+                let _ = child.wait();
+                let _ = std::fs::remove_file(&out_path);
+                let _ = std::fs::remove_file(&err_path);
+                return Err(DecodeError::Timeout {
+                    secs: limits.timeout.as_secs(),
+                });
+            }
+            None => std::thread::sleep(FFMPEG_POLL),
+        }
+    };
+    let stdout = std::fs::read(&out_path).unwrap_or_default();
+    let stderr = std::fs::read(&err_path).unwrap_or_default();
+    let _ = std::fs::remove_file(&out_path);
+    let _ = std::fs::remove_file(&err_path);
+    let stderr =
+        String::from_utf8_lossy(&stderr[stderr.len().saturating_sub(FFMPEG_STDERR_TAIL)..])
+            .trim()
+            .to_string();
+    Ok(ChildOutput {
+        status,
+        stdout,
+        stderr,
+    })
+}
+
+/// A failed decoder run: out of memory when the loader or an allocation said so or a signal
+/// ended it (what hitting `RLIMIT_AS` looks like), otherwise the decoder's own reason.
+fn decoder_failed(output: ChildOutput, limits: &DecodeLimits) -> DecodeError {
+    use std::os::unix::process::ExitStatusExt;
+    let text = output.stderr.to_ascii_lowercase();
+    let memory = text.contains("alloc")
+        || text.contains("failed to map")
+        || text.contains("out of memory")
+        || output.status.signal().is_some();
+    if memory {
+        DecodeError::OutOfMemory {
+            limit_mib: limits.max_memory_bytes >> 20,
+            status: output.status.to_string(),
+            stderr: output.stderr,
+        }
+    } else {
+        DecodeError::Ffmpeg {
+            status: output.status.to_string(),
+            stderr: output.stderr,
+        }
+    }
+}
+
+/// The ffprobe executable: `$DASHPOSE_FFPROBE`, else `ffprobe` on PATH.
+pub fn ffprobe_program() -> PathBuf {
+    std::env::var_os(FFPROBE_ENV)
+        .map(PathBuf::from)
+        .unwrap_or_else(|| "ffprobe".into())
+}
+
+/// Checks the first video stream's resolution and the duration before anything is decoded.
+fn probe_video(
+    path: &Path,
+    scratch: &Path,
+    limits: &DecodeLimits,
+    deadline: Instant,
+) -> Result<(), DecodeError> {
+    let mut cmd = Command::new(ffprobe_program());
+    cmd.args(["-v", "error", "-select_streams", "v:0"])
+        .args(["-show_entries", "stream=width,height:format=duration"])
+        .args(["-of", "json"])
+        .arg(path);
+    let output = run_limited(cmd, "ffprobe", scratch, limits, deadline)?;
+    if !output.status.success() {
+        return Err(decoder_failed(output, limits));
+    }
+    let probe: serde_json::Value =
+        serde_json::from_slice(&output.stdout).map_err(|e| DecodeError::Ffmpeg {
+            status: "ffprobe output unreadable".into(),
+            stderr: e.to_string(),
+        })?;
+    let stream = &probe["streams"][0];
+    let (Some(width), Some(height)) = (stream["width"].as_u64(), stream["height"].as_u64()) else {
+        return Err(DecodeError::Ffmpeg {
+            status: "no frames decoded".into(),
+            stderr: "no video stream".into(),
+        });
+    };
+    let (width, height) = (
+        u32::try_from(width).unwrap_or(u32::MAX),
+        u32::try_from(height).unwrap_or(u32::MAX),
+    );
+    if width > limits.max_width || height > limits.max_height {
+        return Err(DecodeError::FrameTooLarge {
+            frame: 0,
+            width,
+            height,
+            max_width: limits.max_width,
+            max_height: limits.max_height,
+        });
+    }
+    // Streams without a container duration (raw MJPEG) are bounded by max_frames instead.
+    let duration = probe["format"]["duration"]
+        .as_str()
+        .and_then(|d| d.parse::<f64>().ok());
+    if let Some(secs) = duration.filter(|d| *d > limits.max_duration.as_secs_f64()) {
+        return Err(DecodeError::TooLong {
+            secs,
+            limit: limits.max_duration.as_secs(),
+        });
+    }
+    Ok(())
+}
+
 /// The ffmpeg executable: `$DASHPOSE_FFMPEG`, else `ffmpeg` on PATH.
 pub fn ffmpeg_program() -> PathBuf {
     std::env::var_os(FFMPEG_ENV)
@@ -516,14 +734,16 @@ pub fn ffmpeg_program() -> PathBuf {
 }
 
 /// Decodes the first video stream of `path` into grayscale PNGs in `out_dir` (which must exist),
-/// killing ffmpeg when `limits.timeout` passes. More frames than `limits.max_frames` is an error,
-/// never a silent cut.
+/// after [`probe_video`] checked its size and duration; both children are killed when
+/// `limits.timeout` passes. More frames than `limits.max_frames` is an error, never a silent cut.
 pub fn decode_video(
     path: &Path,
     sampling: Sampling,
     out_dir: &Path,
     limits: &DecodeLimits,
 ) -> Result<Vec<FrameFile>, DecodeError> {
+    let deadline = Instant::now() + limits.timeout;
+    probe_video(path, out_dir, limits, deadline)?;
     let mut cmd = Command::new(ffmpeg_program());
     cmd.args(["-nostdin", "-hide_banner", "-loglevel", "error", "-i"])
         .arg(path)
@@ -549,37 +769,10 @@ pub fn decode_video(
     ])
     .args(["-f", "image2", "-start_number", "0"])
     .arg(out_dir.join("%06d.png"));
-    let log_path = out_dir.join("ffmpeg-stderr.log");
-    let log = File::create(&log_path).map_err(io_err("create", &log_path))?;
-    cmd.stdin(Stdio::null()).stdout(Stdio::null()).stderr(log);
-    let mut child = cmd.spawn().map_err(DecodeError::FfmpegMissing)?;
-    let deadline = Instant::now() + limits.timeout;
-    let status = loop {
-        match child
-            .try_wait()
-            .map_err(io_err("wait for ffmpeg on", path))?
-        {
-            Some(status) => break status,
-            None if Instant::now() >= deadline => {
-                let _ = child.kill();
-                let _ = child.wait();
-                return Err(DecodeError::Timeout {
-                    secs: limits.timeout.as_secs(),
-                });
-            }
-            None => std::thread::sleep(FFMPEG_POLL),
-        }
-    };
-    let stderr = std::fs::read(&log_path).unwrap_or_default();
-    let _ = std::fs::remove_file(&log_path);
-    let tail = String::from_utf8_lossy(&stderr[stderr.len().saturating_sub(FFMPEG_STDERR_TAIL)..])
-        .trim()
-        .to_string();
-    if !status.success() {
-        return Err(DecodeError::Ffmpeg {
-            status: status.to_string(),
-            stderr: tail,
-        });
+    let output = run_limited(cmd, "ffmpeg", out_dir, limits, deadline)?;
+    let tail = output.stderr.clone();
+    if !output.status.success() {
+        return Err(decoder_failed(output, limits));
     }
     let mut names: Vec<PathBuf> = std::fs::read_dir(out_dir)
         .map_err(io_err("list", out_dir))?
@@ -795,6 +988,132 @@ mod tests {
             sampled_positions(3, Sampling::Fps(5.0)),
             Err(DecodeError::FpsOnArchive)
         ));
+    }
+
+    fn ffmpeg_missing() -> bool {
+        let missing = Command::new(ffmpeg_program())
+            .arg("-version")
+            .output()
+            .is_err();
+        if missing {
+            eprintln!("skipping: ffmpeg not installed (scripts/provision.sh installs it)");
+        }
+        missing
+    }
+
+    /// A 64x48 test-pattern MP4 of `secs` seconds at 5 fps, made by ffmpeg itself.
+    fn test_video(dir: &Path, secs: u32) -> PathBuf {
+        let path = dir.join("clip.mp4");
+        let status = Command::new(ffmpeg_program())
+            .args(["-loglevel", "error", "-f", "lavfi", "-i"])
+            .arg(format!("testsrc=duration={secs}:size=64x48:rate=5"))
+            .args(["-pix_fmt", "yuv420p", "-y"])
+            .arg(&path)
+            .status()
+            .expect("ffmpeg");
+        assert!(status.success());
+        path
+    }
+
+    #[test]
+    fn decoder_children_are_killed_at_the_deadline() {
+        let dir = tempfile::tempdir().unwrap();
+        let limits = DecodeLimits {
+            timeout: Duration::from_millis(200),
+            ..DecodeLimits::default()
+        };
+        let mut sleeper = Command::new("sleep");
+        sleeper.arg("30");
+        let started = Instant::now();
+        let deadline = started + limits.timeout;
+        let err = run_limited(sleeper, "sleep", dir.path(), &limits, deadline)
+            .err()
+            .expect("killed");
+        assert!(matches!(err, DecodeError::Timeout { .. }), "{err}");
+        assert!(
+            started.elapsed() < Duration::from_secs(5),
+            "killed promptly"
+        );
+    }
+
+    #[test]
+    fn decoder_children_run_under_the_address_space_limit() {
+        if ffmpeg_missing() {
+            return;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let video = test_video(dir.path(), 1);
+        let out = dir.path().join("out");
+        std::fs::create_dir(&out).unwrap();
+        // 16 MiB cannot even map ffmpeg's shared libraries: the limit is what stops it.
+        let tiny = DecodeLimits {
+            max_memory_bytes: 16 << 20,
+            ..DecodeLimits::default()
+        };
+        let err = decode_video(&video, Sampling::All, &out, &tiny).unwrap_err();
+        assert!(
+            matches!(err, DecodeError::OutOfMemory { limit_mib: 16, .. }),
+            "{err}"
+        );
+        assert!(!err.is_retryable());
+        let frames = decode_video(&video, Sampling::All, &out, &DecodeLimits::default()).unwrap();
+        assert_eq!(
+            frames.len(),
+            5,
+            "the same clip decodes under the default limit"
+        );
+    }
+
+    #[test]
+    fn videos_over_the_duration_or_resolution_limit_are_refused_before_decoding() {
+        if ffmpeg_missing() {
+            return;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let video = test_video(dir.path(), 2);
+        let out = dir.path().join("out");
+        std::fs::create_dir(&out).unwrap();
+        let short = DecodeLimits {
+            max_duration: Duration::from_secs(1),
+            ..DecodeLimits::default()
+        };
+        let err = decode_video(&video, Sampling::All, &out, &short).unwrap_err();
+        assert!(
+            matches!(err, DecodeError::TooLong { limit: 1, secs } if (secs - 2.0).abs() < 0.3),
+            "{err}"
+        );
+        let narrow = DecodeLimits {
+            max_width: 32,
+            ..DecodeLimits::default()
+        };
+        let err = decode_video(&video, Sampling::All, &out, &narrow).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "frame 0 is 64x48 pixels; the limit is 32x4320"
+        );
+        let pngs = std::fs::read_dir(&out).unwrap().count();
+        assert_eq!(pngs, 0, "nothing was decoded");
+    }
+
+    #[test]
+    fn archive_frames_over_the_resolution_limit_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let zip = dir.path().join("clip.zip");
+        write_zip(
+            &zip,
+            &[("000.png", png_bytes(0)), ("001.png", png_bytes(1))],
+        );
+        let out = dir.path().join("out");
+        std::fs::create_dir(&out).unwrap();
+        let low = DecodeLimits {
+            max_height: 30,
+            ..DecodeLimits::default()
+        };
+        let err = extract_archive(&zip, ClipFormat::Zip, Sampling::All, &out, &low).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "frame 0 is 40x36 pixels; the limit is 7680x30"
+        );
     }
 
     #[test]

@@ -178,12 +178,18 @@ impl Queue {
         self.reap().await
     }
 
+    /// Cancels a job of any fleet (the queue serves every fleet; the API scopes its own calls).
     pub async fn cancel_job(&self, job: JobId) -> Result<crate::domain::Job, StoreError> {
-        self.store.cancel_job(job).await
+        self.store
+            .cancel_job(&crate::domain::Scope::BackOffice, job)
+            .await
     }
 
+    /// Retries a job of any fleet.
     pub async fn retry_job(&self, job: JobId) -> Result<crate::domain::Job, StoreError> {
-        self.store.retry_job(job).await
+        self.store
+            .retry_job(&crate::domain::Scope::BackOffice, job)
+            .await
     }
 
     /// Starts heartbeating `lease` every `heartbeat_every` on the async runtime until the

@@ -7,6 +7,10 @@
 //! `postgres.rs` hold only what differs (connecting, migrations, the claim statement, error
 //! classification, LISTEN/NOTIFY). Depends on `domain` only.
 //!
+//! Tenancy: every read of clips, jobs, tasks and results takes the caller's [`Scope`]; a fleet's
+//! scope adds `fleet = $fleet` to the statement itself, so another fleet's rows are never read
+//! (they look exactly like rows that do not exist). Workers and tools use [`Scope::BackOffice`].
+//!
 //! Queue invariants the SQL keeps (the policy around them lives in `crate::queue`):
 //! - a claim moves one `queued` task whose `run_after` has passed to `leased`, `attempts + 1`;
 //! - a lease is `(task, worker, attempt)`; heartbeat, complete, fail and release count only when
@@ -30,9 +34,10 @@ use std::time::Duration;
 
 use tokio::sync::Notify;
 
+use crate::domain::tenancy::{new_token, token_sha256};
 use crate::domain::{
-    Clip, ClipId, Job, JobId, JobStatus, NewTask, PairResult, Task, TaskId, TaskKind, TaskState,
-    UnixMillis,
+    ApiKey, Clip, ClipId, Job, JobId, JobStatus, KeyId, NewTask, PairResult, Scope, Task, TaskId,
+    TaskKind, TaskState, UnixMillis,
 };
 
 /// Connections per pool unless the caller asks for another number.
@@ -74,6 +79,11 @@ pub enum StoreError {
         status: JobStatus,
         action: &'static str,
     },
+    #[error(
+        "Idempotency-Key `{key}` was already used for clip {clip} with different content; \
+         use a new key for a different upload"
+    )]
+    IdempotencyMismatch { key: String, clip: ClipId },
     #[error("stored {what} is corrupt: {detail}")]
     Corrupt { what: &'static str, detail: String },
 }
@@ -156,6 +166,9 @@ pub struct NewClip {
     pub blob_path: String,
     pub frame_count: Option<u32>,
     pub idempotency_key: Option<String>,
+    /// Fingerprint of the upload's parts; a second upload with the same idempotency key and a
+    /// different fingerprint is refused with [`StoreError::IdempotencyMismatch`].
+    pub request_sha256: Option<String>,
 }
 
 /// What `create_clip_job` stored, or found under the same idempotency key.
@@ -379,36 +392,41 @@ impl Store {
         Ok(created)
     }
 
-    pub async fn get_clip(&self, id: ClipId) -> Result<Option<Clip>> {
-        dispatch!(self.get_clip(id))
+    pub async fn get_clip(&self, scope: &Scope, id: ClipId) -> Result<Option<Clip>> {
+        dispatch!(self.get_clip(scope, id))
     }
 
-    pub async fn get_job(&self, id: JobId) -> Result<Option<Job>> {
-        dispatch!(self.get_job(id))
+    pub async fn get_job(&self, scope: &Scope, id: JobId) -> Result<Option<Job>> {
+        dispatch!(self.get_job(scope, id))
     }
 
     /// Jobs of a clip, oldest first.
-    pub async fn jobs_of_clip(&self, clip: ClipId) -> Result<Vec<Job>> {
-        dispatch!(self.jobs_of_clip(clip))
+    pub async fn jobs_of_clip(&self, scope: &Scope, clip: ClipId) -> Result<Vec<Job>> {
+        dispatch!(self.jobs_of_clip(scope, clip))
     }
 
     /// A page of jobs, newest first; pass the last id as `before` for the next page.
-    pub async fn list_jobs(&self, filter: &JobFilter) -> Result<Vec<Job>> {
-        dispatch!(self.list_jobs(filter))
+    pub async fn list_jobs(&self, scope: &Scope, filter: &JobFilter) -> Result<Vec<Job>> {
+        dispatch!(self.list_jobs(scope, filter))
     }
 
     /// Tasks of a job in creation order.
-    pub async fn list_tasks(&self, job: JobId) -> Result<Vec<Task>> {
-        dispatch!(self.list_tasks(job))
+    pub async fn list_tasks(&self, scope: &Scope, job: JobId) -> Result<Vec<Task>> {
+        dispatch!(self.list_tasks(scope, job))
     }
 
     /// Pair results of a job by pair index.
-    pub async fn pair_results(&self, job: JobId) -> Result<Vec<PairResult>> {
-        dispatch!(self.pair_results(job))
+    pub async fn pair_results(&self, scope: &Scope, job: JobId) -> Result<Vec<PairResult>> {
+        dispatch!(self.pair_results(scope, job))
     }
 
-    pub async fn pair_result(&self, job: JobId, pair_index: u32) -> Result<Option<PairResult>> {
-        dispatch!(self.pair_result(job, pair_index))
+    pub async fn pair_result(
+        &self,
+        scope: &Scope,
+        job: JobId,
+        pair_index: u32,
+    ) -> Result<Option<PairResult>> {
+        dispatch!(self.pair_result(scope, job, pair_index))
     }
 
     pub async fn stats(&self) -> Result<QueueStats> {
@@ -480,18 +498,52 @@ impl Store {
 
     /// Cancels a queued or running job: its open tasks fail with "job canceled", so their holders'
     /// heartbeats and completions stop counting.
-    pub async fn cancel_job(&self, id: JobId) -> Result<Job> {
+    pub async fn cancel_job(&self, scope: &Scope, id: JobId) -> Result<Job> {
         let now = self.now();
-        dispatch!(self.cancel_job(id, now))
+        dispatch!(self.cancel_job(scope, id, now))
     }
 
     /// Requeues a failed or canceled job: its failed tasks get fresh attempts; finished pairs are
     /// kept, so the job resumes where it stopped.
-    pub async fn retry_job(&self, id: JobId) -> Result<Job> {
+    pub async fn retry_job(&self, scope: &Scope, id: JobId) -> Result<Job> {
         let now = self.now();
-        let job = dispatch!(self.retry_job(id, now))?;
+        let job = dispatch!(self.retry_job(scope, id, now))?;
         self.wake.notify_waiters();
         Ok(job)
+    }
+
+    /// Creates an API key for `scope` and returns it with its secret token, which is stored only
+    /// as its SHA-256 and cannot be shown again.
+    pub async fn create_api_key(
+        &self,
+        scope: &Scope,
+        label: Option<&str>,
+    ) -> Result<(ApiKey, String)> {
+        let token = new_token();
+        let key = dispatch!(self.insert_api_key(
+            KeyId::new(),
+            &token_sha256(&token),
+            scope,
+            label,
+            self.now()
+        ))?;
+        Ok((key, token))
+    }
+
+    /// The key whose token is `token` (revoked keys included: the caller checks), or `None`.
+    pub async fn api_key_for_token(&self, token: &str) -> Result<Option<ApiKey>> {
+        dispatch!(self.api_key_by_digest(&token_sha256(token)))
+    }
+
+    /// Every key, oldest first (digests are never returned).
+    pub async fn list_api_keys(&self) -> Result<Vec<ApiKey>> {
+        dispatch!(self.list_api_keys())
+    }
+
+    /// Revokes a key (idempotent: the first revocation time is kept). `NotFound` for an unknown id.
+    pub async fn revoke_api_key(&self, id: KeyId) -> Result<ApiKey> {
+        let now = self.now();
+        dispatch!(self.revoke_api_key(id, now))
     }
 
     /// Waits until work may have been enqueued (a local enqueue or, on Postgres, a NOTIFY from any
@@ -552,16 +604,31 @@ mod tests {
                 })
                 .collect()
         }
-        let sqlite = include_str!("../../migrations/sqlite/0001_queue.sql");
-        let postgres = include_str!("../../migrations/postgres/0001_queue.sql");
-        assert_eq!(normalized(sqlite), normalized(postgres));
-        let count = |dir: &str| std::fs::read_dir(dir).map(|d| d.count()).unwrap_or(0);
         let root = env!("CARGO_MANIFEST_DIR");
-        assert_eq!(
-            count(&format!("{root}/migrations/sqlite")),
-            count(&format!("{root}/migrations/postgres")),
-            "each migration exists for both backends"
-        );
+        let names = |dir: &str| {
+            let mut names: Vec<String> = std::fs::read_dir(format!("{root}/migrations/{dir}"))
+                .map(|d| {
+                    d.filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into()))
+                        .collect()
+                })
+                .unwrap_or_default();
+            names.sort();
+            names
+        };
+        let (sqlite, postgres) = (names("sqlite"), names("postgres"));
+        assert_eq!(sqlite, postgres, "each migration exists for both backends");
+        assert!(sqlite.len() >= 2, "{sqlite:?}");
+        for name in &sqlite {
+            let read = |dir: &str| {
+                std::fs::read_to_string(format!("{root}/migrations/{dir}/{name}"))
+                    .unwrap_or_else(|e| panic!("{dir}/{name}: {e}"))
+            };
+            assert_eq!(
+                normalized(&read("sqlite")),
+                normalized(&read("postgres")),
+                "{name} differs beyond column types"
+            );
+        }
     }
 
     #[test]

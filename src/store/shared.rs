@@ -12,8 +12,8 @@ use uuid::Uuid;
 
 use super::{Result, StoreError};
 use crate::domain::{
-    Clip, ClipId, Job, JobId, JobProgress, PairResult, Task, TaskId, TaskKind, TaskState,
-    UnixMillis,
+    ApiKey, Clip, ClipId, Job, JobId, JobProgress, KeyId, PairResult, Scope, Task, TaskId,
+    TaskKind, TaskState, UnixMillis,
 };
 
 macro_rules! clip_columns {
@@ -24,7 +24,7 @@ macro_rules! clip_columns {
 }
 macro_rules! job_columns {
     () => {
-        "id, clip_id, status, stage, progress_done, progress_total, error, timings, metrics, \
+        "id, clip_id, fleet, status, stage, progress_done, progress_total, error, timings, metrics, \
          trajectory, created_at, started_at, finished_at, updated_at"
     };
 }
@@ -60,6 +60,7 @@ pub(super) struct ClipRow {
 pub(super) struct JobRow {
     pub(super) id: Uuid,
     pub(super) clip_id: Uuid,
+    pub(super) fleet: Option<String>,
     pub(super) status: String,
     pub(super) stage: Option<String>,
     pub(super) progress_done: i64,
@@ -100,6 +101,43 @@ pub(super) struct PairRow {
     pub(super) frame_j: i64,
     pub(super) result: JsonValue,
     pub(super) matches: Option<JsonValue>,
+}
+
+#[derive(Debug, sqlx::FromRow)]
+pub(super) struct KeyRow {
+    pub(super) id: Uuid,
+    pub(super) role: String,
+    pub(super) fleet: Option<String>,
+    pub(super) label: Option<String>,
+    pub(super) created_at: i64,
+    pub(super) revoked_at: Option<i64>,
+}
+
+macro_rules! key_columns {
+    () => {
+        "id, role, fleet, label, created_at, revoked_at"
+    };
+}
+pub(super) use key_columns;
+
+pub(super) fn key_from_row(row: KeyRow) -> Result<ApiKey> {
+    let scope = match (row.role.as_str(), row.fleet) {
+        ("fleet", Some(fleet)) => Scope::Fleet(fleet),
+        ("back_office", None) => Scope::BackOffice,
+        (role, fleet) => {
+            return Err(corrupt(
+                "api key",
+                format!("role `{role}` with fleet {fleet:?}"),
+            ))
+        }
+    };
+    Ok(ApiKey {
+        id: KeyId::from_uuid(row.id),
+        scope,
+        label: row.label,
+        created_at: UnixMillis(row.created_at),
+        revoked_at: row.revoked_at.map(UnixMillis),
+    })
 }
 
 /// An expired lease found by the reaper.
@@ -160,6 +198,7 @@ pub(super) fn job_from_row(row: JobRow) -> Result<Job> {
     Ok(Job {
         id: JobId::from_uuid(row.id),
         clip_id: ClipId::from_uuid(row.clip_id),
+        fleet: row.fleet,
         status: parse("job status", &row.status)?,
         stage: row
             .stage
@@ -243,13 +282,14 @@ macro_rules! shared_sql {
         mod shared_impl {
         use super::$backend;
         use $crate::domain::{
-            Clip, ClipId, Job, JobId, JobStatus, NewTask, PairResult, Task, TaskId, TaskKind,
-            TaskState, UnixMillis,
+            ApiKey, Clip, ClipId, Job, JobId, JobStatus, KeyId, NewTask, PairResult, Scope, Task,
+            TaskId, TaskKind, TaskState, UnixMillis,
         };
         use $crate::store::shared::{
             clip_columns, clip_from_row, i64_from, job_columns, job_error, job_from_row,
-            pair_columns, pair_from_row, parse, task_columns, task_from_row, ClipRow,
-            ExpiredRow, JobRow, PairRow, TaskRow, DONE_IF_HELD, REQUEUE_IF_HELD,
+            key_columns, key_from_row, pair_columns, pair_from_row, parse, task_columns,
+            task_from_row, ClipRow, ExpiredRow, JobRow, KeyRow, PairRow, TaskRow, DONE_IF_HELD,
+            REQUEUE_IF_HELD,
         };
         use $crate::store::{
             Claimed, CompleteOutcome, Completion, CreatedClip, FailOutcome, JobFilter, Lease,
@@ -287,8 +327,8 @@ macro_rules! shared_sql {
                 let inserted: Option<ClipRow> = sqlx::query_as(concat!(
                     "INSERT INTO clips (",
                     clip_columns!(),
-                    ") VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9) ON CONFLICT DO NOTHING \
-                     RETURNING ",
+                    ", request_sha256) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10) \
+                     ON CONFLICT DO NOTHING RETURNING ",
                     clip_columns!()
                 ))
                 .bind(clip.id.as_uuid())
@@ -300,6 +340,7 @@ macro_rules! shared_sql {
                 .bind(clip.frame_count.map(i64::from))
                 .bind(&clip.idempotency_key)
                 .bind(now.0)
+                .bind(&clip.request_sha256)
                 .fetch_optional(&mut *tx)
                 .await
                 .map_err(Self::db(OP))?;
@@ -317,6 +358,23 @@ macro_rules! shared_sql {
                     .fetch_one(&mut *tx)
                     .await
                     .map_err(Self::db(OP))?;
+                    let first_sha: Option<String> =
+                        sqlx::query_scalar("SELECT request_sha256 FROM clips WHERE id = $1")
+                            .bind(existing.id)
+                            .fetch_one(&mut *tx)
+                            .await
+                            .map_err(Self::db(OP))?;
+                    // Same key, different parts: a client bug, never a retry. Rows from before
+                    // the fingerprint existed (NULL) are taken as the same request.
+                    if let (Some(first), Some(this)) = (&first_sha, &clip.request_sha256) {
+                        if first != this {
+                            tx.rollback().await.map_err(Self::db(OP))?;
+                            return Err(StoreError::IdempotencyMismatch {
+                                key: clip.idempotency_key.clone().unwrap_or_default(),
+                                clip: ClipId::from_uuid(existing.id),
+                            });
+                        }
+                    }
                     let job: JobRow = sqlx::query_as(concat!(
                         "SELECT ",
                         job_columns!(),
@@ -335,13 +393,14 @@ macro_rules! shared_sql {
                 };
 
                 let job: JobRow = sqlx::query_as(concat!(
-                    "INSERT INTO jobs (id, clip_id, status, progress_done, progress_total, \
-                     created_at, updated_at) VALUES ($1, $2, 'queued', 0, 0, $3, $3) RETURNING ",
+                    "INSERT INTO jobs (id, clip_id, fleet, status, progress_done, progress_total, \
+                     created_at, updated_at) VALUES ($1, $2, $4, 'queued', 0, 0, $3, $3) RETURNING ",
                     job_columns!()
                 ))
                 .bind(job_id.as_uuid())
                 .bind(clip.id.as_uuid())
                 .bind(now.0)
+                .bind(&clip.fleet)
                 .fetch_one(&mut *tx)
                 .await
                 .map_err(Self::db(OP))?;
@@ -450,10 +509,14 @@ macro_rules! shared_sql {
                 Ok(())
             }
 
-            pub(in $crate::store) async fn get_clip(&self, id: ClipId) -> Result<Option<Clip>> {
-                let row: Option<ClipRow> =
-                    sqlx::query_as(concat!("SELECT ", clip_columns!(), " FROM clips WHERE id = $1"))
+            pub(in $crate::store) async fn get_clip(&self, scope: &Scope, id: ClipId) -> Result<Option<Clip>> {
+                let row: Option<ClipRow> = sqlx::query_as(concat!(
+                    "SELECT ",
+                    clip_columns!(),
+                    " FROM clips WHERE id = $1 AND ($2 IS NULL OR fleet = $2)"
+                ))
                         .bind(id.as_uuid())
+                        .bind(scope.fleet())
                         .fetch_optional(&self.pool)
                         .await
                         .map_err(Self::db("get_clip"))?;
@@ -469,80 +532,90 @@ macro_rules! shared_sql {
                 Ok(n > 0)
             }
 
-            pub(in $crate::store) async fn get_job(&self, id: JobId) -> Result<Option<Job>> {
-                let row: Option<JobRow> =
-                    sqlx::query_as(concat!("SELECT ", job_columns!(), " FROM jobs WHERE id = $1"))
+            pub(in $crate::store) async fn get_job(&self, scope: &Scope, id: JobId) -> Result<Option<Job>> {
+                let row: Option<JobRow> = sqlx::query_as(concat!(
+                    "SELECT ",
+                    job_columns!(),
+                    " FROM jobs WHERE id = $1 AND ($2 IS NULL OR fleet = $2)"
+                ))
                         .bind(id.as_uuid())
+                        .bind(scope.fleet())
                         .fetch_optional(&self.pool)
                         .await
                         .map_err(Self::db("get_job"))?;
                 row.map(job_from_row).transpose()
             }
 
-            pub(in $crate::store) async fn jobs_of_clip(&self, clip: ClipId) -> Result<Vec<Job>> {
+            pub(in $crate::store) async fn jobs_of_clip(&self, scope: &Scope, clip: ClipId) -> Result<Vec<Job>> {
                 let rows: Vec<JobRow> = sqlx::query_as(concat!(
                     "SELECT ",
                     job_columns!(),
-                    " FROM jobs WHERE clip_id = $1 ORDER BY id"
+                    " FROM jobs WHERE clip_id = $1 AND ($2 IS NULL OR fleet = $2) ORDER BY id"
                 ))
                 .bind(clip.as_uuid())
+                .bind(scope.fleet())
                 .fetch_all(&self.pool)
                 .await
                 .map_err(Self::db("jobs_of_clip"))?;
                 rows.into_iter().map(job_from_row).collect()
             }
 
-            pub(in $crate::store) async fn list_jobs(&self, filter: &JobFilter) -> Result<Vec<Job>> {
+            pub(in $crate::store) async fn list_jobs(&self, scope: &Scope, filter: &JobFilter) -> Result<Vec<Job>> {
                 let rows: Vec<JobRow> = sqlx::query_as(concat!(
                     "SELECT ",
                     job_columns!(),
                     " FROM jobs WHERE ($1 IS NULL OR status = $1) \
                      AND ($2 IS NULL OR clip_id IN (SELECT id FROM clips WHERE vehicle_id = $2)) \
-                     AND ($3 IS NULL OR id < $3) ORDER BY id DESC LIMIT $4"
+                     AND ($3 IS NULL OR id < $3) AND ($5 IS NULL OR fleet = $5) \
+                     ORDER BY id DESC LIMIT $4"
                 ))
                 .bind(filter.status.map(|s| s.as_str()))
                 .bind(&filter.vehicle_id)
                 .bind(filter.before.map(|id| id.as_uuid()))
                 .bind(i64::from(filter.limit.clamp(1, MAX_PAGE)))
+                .bind(scope.fleet())
                 .fetch_all(&self.pool)
                 .await
                 .map_err(Self::db("list_jobs"))?;
                 rows.into_iter().map(job_from_row).collect()
             }
 
-            pub(in $crate::store) async fn list_tasks(&self, job: JobId) -> Result<Vec<Task>> {
+            pub(in $crate::store) async fn list_tasks(&self, scope: &Scope, job: JobId) -> Result<Vec<Task>> {
                 let rows: Vec<TaskRow> = sqlx::query_as(concat!(
                     "SELECT ",
                     task_columns!(),
-                    " FROM tasks WHERE job_id = $1 ORDER BY id"
+                    " FROM tasks WHERE job_id = $1 AND ($2 IS NULL OR EXISTS (SELECT 1 FROM jobs WHERE jobs.id = $1 AND jobs.fleet = $2)) ORDER BY id"
                 ))
                 .bind(job.as_uuid())
+                .bind(scope.fleet())
                 .fetch_all(&self.pool)
                 .await
                 .map_err(Self::db("list_tasks"))?;
                 rows.into_iter().map(task_from_row).collect()
             }
 
-            pub(in $crate::store) async fn pair_results(&self, job: JobId) -> Result<Vec<PairResult>> {
+            pub(in $crate::store) async fn pair_results(&self, scope: &Scope, job: JobId) -> Result<Vec<PairResult>> {
                 let rows: Vec<PairRow> = sqlx::query_as(concat!(
                     "SELECT ",
                     pair_columns!(),
-                    " FROM pair_results WHERE job_id = $1 ORDER BY pair_index"
+                    " FROM pair_results WHERE job_id = $1 AND ($2 IS NULL OR EXISTS (SELECT 1 FROM jobs WHERE jobs.id = $1 AND jobs.fleet = $2)) ORDER BY pair_index"
                 ))
                 .bind(job.as_uuid())
+                .bind(scope.fleet())
                 .fetch_all(&self.pool)
                 .await
                 .map_err(Self::db("pair_results"))?;
                 rows.into_iter().map(pair_from_row).collect()
             }
 
-            pub(in $crate::store) async fn pair_result(&self, job: JobId, index: u32) -> Result<Option<PairResult>> {
+            pub(in $crate::store) async fn pair_result(&self, scope: &Scope, job: JobId, index: u32) -> Result<Option<PairResult>> {
                 let row: Option<PairRow> = sqlx::query_as(concat!(
                     "SELECT ",
                     pair_columns!(),
-                    " FROM pair_results WHERE job_id = $1 AND pair_index = $2"
+                    " FROM pair_results WHERE job_id = $1 AND ($2 IS NULL OR EXISTS (SELECT 1 FROM jobs WHERE jobs.id = $1 AND jobs.fleet = $2)) AND pair_index = $3"
                 ))
                 .bind(job.as_uuid())
+                .bind(scope.fleet())
                 .bind(i64::from(index))
                 .fetch_optional(&self.pool)
                 .await
@@ -869,6 +942,7 @@ macro_rules! shared_sql {
             /// Sets a job's status when it is in one of `from`; otherwise reports why not.
             async fn transition_job(
                 tx: &mut Tx,
+                scope: &Scope,
                 id: JobId,
                 action: &'static str,
                 sql: &'static str,
@@ -877,14 +951,19 @@ macro_rules! shared_sql {
                 let row: Option<JobRow> = sqlx::query_as(sql)
                     .bind(id.as_uuid())
                     .bind(now.0)
+                    .bind(scope.fleet())
                     .fetch_optional(&mut **tx)
                     .await
                     .map_err(Self::db(action))?;
                 if let Some(row) = row {
                     return job_from_row(row);
                 }
-                let status: Option<String> = sqlx::query_scalar("SELECT status FROM jobs WHERE id = $1")
+                // Another fleet's job is "not found", exactly like a job that does not exist.
+                let status: Option<String> = sqlx::query_scalar(
+                    "SELECT status FROM jobs WHERE id = $1 AND ($2 IS NULL OR fleet = $2)",
+                )
                     .bind(id.as_uuid())
+                    .bind(scope.fleet())
                     .fetch_optional(&mut **tx)
                     .await
                     .map_err(Self::db(action))?;
@@ -898,16 +977,18 @@ macro_rules! shared_sql {
                 }
             }
 
-            pub(in $crate::store) async fn cancel_job(&self, id: JobId, now: UnixMillis) -> Result<Job> {
+            pub(in $crate::store) async fn cancel_job(&self, scope: &Scope, id: JobId, now: UnixMillis) -> Result<Job> {
                 const OP: &str = "cancel";
                 let mut tx = self.begin_write().await.map_err(Self::db(OP))?;
                 let job = Self::transition_job(
                     &mut tx,
+                    scope,
                     id,
                     OP,
                     concat!(
                         "UPDATE jobs SET status = 'canceled', error = 'canceled', finished_at = $2, ",
-                        "updated_at = $2 WHERE id = $1 AND status IN ('queued', 'running') RETURNING ",
+                        "updated_at = $2 WHERE id = $1 AND status IN ('queued', 'running') ",
+                        "AND ($3 IS NULL OR fleet = $3) RETURNING ",
                         job_columns!()
                     ),
                     now,
@@ -918,16 +999,18 @@ macro_rules! shared_sql {
                 Ok(job)
             }
 
-            pub(in $crate::store) async fn retry_job(&self, id: JobId, now: UnixMillis) -> Result<Job> {
+            pub(in $crate::store) async fn retry_job(&self, scope: &Scope, id: JobId, now: UnixMillis) -> Result<Job> {
                 const OP: &str = "retry";
                 let mut tx = self.begin_write().await.map_err(Self::db(OP))?;
                 let job = Self::transition_job(
                     &mut tx,
+                    scope,
                     id,
                     OP,
                     concat!(
                         "UPDATE jobs SET status = 'queued', error = NULL, finished_at = NULL, ",
-                        "updated_at = $2 WHERE id = $1 AND status IN ('failed', 'canceled') RETURNING ",
+                        "updated_at = $2 WHERE id = $1 AND status IN ('failed', 'canceled') ",
+                        "AND ($3 IS NULL OR fleet = $3) RETURNING ",
                         job_columns!()
                     ),
                     now,
@@ -946,6 +1029,72 @@ macro_rules! shared_sql {
                 self.notify_enqueued(&mut tx).await.map_err(Self::db(OP))?;
                 tx.commit().await.map_err(Self::db(OP))?;
                 Ok(job)
+            }
+
+            pub(in $crate::store) async fn insert_api_key(
+                &self,
+                id: KeyId,
+                token_sha256: &str,
+                scope: &Scope,
+                label: Option<&str>,
+                now: UnixMillis,
+            ) -> Result<ApiKey> {
+                let row: KeyRow = sqlx::query_as(concat!(
+                    "INSERT INTO api_keys (id, token_sha256, role, fleet, label, created_at) \
+                     VALUES ($1, $2, $3, $4, $5, $6) RETURNING ",
+                    key_columns!()
+                ))
+                .bind(id.as_uuid())
+                .bind(token_sha256)
+                .bind(scope.role())
+                .bind(scope.fleet())
+                .bind(label)
+                .bind(now.0)
+                .fetch_one(&self.pool)
+                .await
+                .map_err(Self::db("insert_api_key"))?;
+                key_from_row(row)
+            }
+
+            pub(in $crate::store) async fn api_key_by_digest(&self, token_sha256: &str) -> Result<Option<ApiKey>> {
+                let row: Option<KeyRow> = sqlx::query_as(concat!(
+                    "SELECT ",
+                    key_columns!(),
+                    " FROM api_keys WHERE token_sha256 = $1"
+                ))
+                .bind(token_sha256)
+                .fetch_optional(&self.pool)
+                .await
+                .map_err(Self::db("api_key_by_digest"))?;
+                row.map(key_from_row).transpose()
+            }
+
+            pub(in $crate::store) async fn list_api_keys(&self) -> Result<Vec<ApiKey>> {
+                let rows: Vec<KeyRow> = sqlx::query_as(concat!(
+                    "SELECT ",
+                    key_columns!(),
+                    " FROM api_keys ORDER BY id"
+                ))
+                .fetch_all(&self.pool)
+                .await
+                .map_err(Self::db("list_api_keys"))?;
+                rows.into_iter().map(key_from_row).collect()
+            }
+
+            pub(in $crate::store) async fn revoke_api_key(&self, id: KeyId, now: UnixMillis) -> Result<ApiKey> {
+                let row: Option<KeyRow> = sqlx::query_as(concat!(
+                    "UPDATE api_keys SET revoked_at = COALESCE(revoked_at, $2) WHERE id = $1 RETURNING ",
+                    key_columns!()
+                ))
+                .bind(id.as_uuid())
+                .bind(now.0)
+                .fetch_optional(&self.pool)
+                .await
+                .map_err(Self::db("revoke_api_key"))?;
+                match row {
+                    Some(row) => key_from_row(row),
+                    None => Err(StoreError::NotFound { what: "api key", id: id.to_string() }),
+                }
             }
         }
         }

@@ -30,7 +30,7 @@ use compute::{ComputeRequest, TaskInput};
 
 use crate::blobs::{BlobError, Blobs};
 use crate::domain::spec::{PairBatch, PlanError};
-use crate::domain::TaskKind;
+use crate::domain::{Scope, TaskKind};
 use crate::pipeline::decode::{DecodeError, DecodeLimits};
 use crate::pipeline::PipelineError;
 use crate::queue::{worker_name, Claimed, CompleteOutcome, FailOutcome, Queue, QueueConfig};
@@ -223,16 +223,16 @@ impl Slot {
         tracing::debug!(worker = self.queue.worker(), "slot stopped");
     }
 
-    /// Reads from the store what the task's kind needs.
+    /// Reads from the store what the task's kind needs (workers serve every fleet).
     async fn gather(&self, claimed: &Claimed) -> Result<TaskInput, TaskError> {
         let store = self.queue.store();
         let job_id = claimed.lease.job_id;
         let job = store
-            .get_job(job_id)
+            .get_job(&Scope::BackOffice, job_id)
             .await?
             .ok_or_else(|| TaskError::BadPayload(format!("job {job_id} is gone")))?;
         let clip = store
-            .get_clip(job.clip_id)
+            .get_clip(&Scope::BackOffice, job.clip_id)
             .await?
             .ok_or_else(|| TaskError::BadPayload(format!("clip {} is gone", job.clip_id)))?;
         Ok(match claimed.task.kind {
@@ -247,8 +247,8 @@ impl Slot {
             }
             TaskKind::Finalize => TaskInput::Finalize(Box::new(tasks::FinalizeInput {
                 clip,
-                results: store.pair_results(job_id).await?,
-                tasks: store.list_tasks(job_id).await?,
+                results: store.pair_results(&Scope::BackOffice, job_id).await?,
+                tasks: store.list_tasks(&Scope::BackOffice, job_id).await?,
             })),
         })
     }
@@ -261,6 +261,7 @@ impl Slot {
 
     async fn run_task_in_span(&self, claimed: &Claimed) {
         let lease = claimed.lease.clone();
+        crate::failpoint::task_point(lease.kind, "claimed");
         let heartbeat = self.queue.start_heartbeat(&lease);
         let shutdown_flag = Arc::new(AtomicBool::new(false));
         let result = match self.gather(claimed).await {
@@ -271,6 +272,9 @@ impl Slot {
             }
         };
         drop(heartbeat);
+        if result.is_ok() {
+            crate::failpoint::task_point(lease.kind, "computed");
+        }
         let outcome = match result {
             Ok(completion) => match self.queue.complete(&lease, &completion).await {
                 Ok(CompleteOutcome::LeaseLost) => Ok("lease lost; completion discarded"),
@@ -297,6 +301,9 @@ impl Slot {
                 }
             }
         };
+        if matches!(outcome, Ok("completed" | "job succeeded")) {
+            crate::failpoint::task_point(lease.kind, "committed");
+        }
         match outcome {
             Ok(what) => tracing::info!(outcome = what, "task done"),
             // The lease will expire and the reaper requeues the task.

@@ -198,6 +198,7 @@ fn prepare_in(
             .map_err(|source| TaskError::Frame { frame: k, source })?;
         timings.merge(&t);
         blobs.put_sync(&BlobKey::features(job, k as u32), &features.to_bytes())?;
+        crate::failpoint::point("prepare:frame");
     }
     let (w, h) = size.unwrap_or((0, 0));
     let intrinsics = spec.camera.intrinsics(w, h);
@@ -289,6 +290,7 @@ pub fn pairs(
             result: json(serde_json::to_value(&record))?,
             matches: Some(json(serde_json::to_value(&matches))?),
         });
+        crate::failpoint::point("pairs:pair");
     }
     Ok(Completion {
         pair_results: results,

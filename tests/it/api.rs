@@ -26,8 +26,11 @@ use nalgebra::{Rotation3, Vector3};
 use serde_json::{json, Value};
 use tower::ServiceExt;
 
+use crate::support::{api_token, bearer};
+
 use dashpose::api::{self, AppState};
 use dashpose::blobs::Blobs;
+use dashpose::domain::Scope;
 use dashpose::geometry::{Intrinsics, RelativePose};
 use dashpose::pipeline::decode::DecodeLimits;
 use dashpose::pipeline::{
@@ -295,6 +298,8 @@ struct Svc {
     store: Store,
     blobs: Blobs,
     pool: Option<WorkerPool>,
+    /// A back-office key's token; [`Svc::call`] sends it unless the request has its own.
+    token: String,
     _dir: tempfile::TempDir,
 }
 
@@ -337,11 +342,13 @@ impl Svc {
             64 << 20,
             DecodeLimits::default(),
         );
+        let token = api_token(&store, &Scope::BackOffice).await;
         let mut svc = Svc {
             state,
             store,
             blobs,
             pool: None,
+            token,
             _dir: dir,
         };
         if let Some(factory) = workers {
@@ -367,7 +374,20 @@ impl Svc {
         }
     }
 
-    async fn call(&self, request: Request<Body>) -> (StatusCode, axum::http::HeaderMap, Value) {
+    /// Sends `request` with the back-office key unless it carries `Authorization` already (an
+    /// empty one is removed: the way to send no key at all).
+    async fn call(&self, mut request: Request<Body>) -> (StatusCode, axum::http::HeaderMap, Value) {
+        let headers = request.headers_mut();
+        match headers.get("authorization").map(|v| v.is_empty()) {
+            None => {
+                let value = bearer(&self.token).parse().expect("header");
+                headers.insert("authorization", value);
+            }
+            Some(true) => {
+                headers.remove("authorization");
+            }
+            Some(false) => {}
+        }
         let response = api::router(self.state.clone())
             .oneshot(request)
             .await
@@ -457,6 +477,12 @@ both!(
     cancel_then_retry_resumes_the_job,
     a_panicking_task_fails_its_job_and_the_thread_serves_on,
     real_pipeline_job_succeeds_with_every_pair_served,
+    a_fleet_cannot_see_list_cancel_or_fetch_another_fleets_jobs,
+    missing_unknown_and_revoked_keys_are_401_and_store_nothing,
+    idempotency_key_reused_with_different_content_is_422,
+    upload_size_and_frame_count_limits_name_the_limit,
+    uploads_in_flight_per_key_are_capped_with_429,
+    a_stalled_upload_times_out_with_408_and_leaves_no_file,
 );
 
 fn approx(a: &Value, b: f64, tol: f64) -> bool {
@@ -1149,8 +1175,14 @@ fn http(
     (status, String::from_utf8_lossy(&body).into_owned())
 }
 
-fn http_json(addr: SocketAddr, method: &str, path: &str) -> (u16, Value) {
-    let (status, body) = http(addr, method, path, &[], b"");
+/// `token` "" sends no key.
+fn http_json(addr: SocketAddr, method: &str, path: &str, token: &str) -> (u16, Value) {
+    let auth: Vec<(&str, String)> = if token.is_empty() {
+        Vec::new()
+    } else {
+        vec![("Authorization", bearer(token))]
+    };
+    let (status, body) = http(addr, method, path, &auth, b"");
     (
         status,
         serde_json::from_str(&body).unwrap_or(Value::String(body)),
@@ -1170,6 +1202,7 @@ async fn real_listener_serves_an_upload_events_docs_and_shuts_down_on_request() 
     let server = tokio::spawn(api::serve(listener, svc.state.clone(), async {
         let _ = stopped.await;
     }));
+    let token = svc.token.clone();
     let result = tokio::task::spawn_blocking(move || {
         let (content_type, body) = multipart(&[
             (
@@ -1183,14 +1216,18 @@ async fn real_listener_serves_an_upload_events_docs_and_shuts_down_on_request() 
             addr,
             "POST",
             "/clips",
-            &[("Content-Type", content_type)],
+            &[
+                ("Content-Type", content_type),
+                ("Authorization", bearer(&token)),
+            ],
             &body,
         );
         assert_eq!(status, 202, "{created}");
         let created: Value = serde_json::from_str(&created).expect("json");
         let job = created["job_id"].as_str().expect("job").to_string();
         // The event stream ends after the job is final: read it whole.
-        let (status, events) = http(addr, "GET", &format!("/jobs/{job}/events"), &[], b"");
+        let auth = [("Authorization", bearer(&token))];
+        let (status, events) = http(addr, "GET", &format!("/jobs/{job}/events"), &auth, b"");
         assert_eq!(status, 200);
         assert!(events.contains("event: progress"), "{events}");
         assert!(
@@ -1199,15 +1236,15 @@ async fn real_listener_serves_an_upload_events_docs_and_shuts_down_on_request() 
         );
         assert!(events.contains("\"status\":\"succeeded\""), "{events}");
         // every_nth = 2 over 10 frames: 5 frames, 4 consecutive pairs.
-        let (_, view) = http_json(addr, "GET", &format!("/jobs/{job}"));
+        let (_, view) = http_json(addr, "GET", &format!("/jobs/{job}"), &token);
         assert_eq!(view["progress"], json!({"done": 4, "total": 4}), "{view}");
-        let (_, poses) = http_json(addr, "GET", &format!("/jobs/{job}/poses"));
+        let (_, poses) = http_json(addr, "GET", &format!("/jobs/{job}/poses"), &token);
         assert_eq!(poses["pairs"][1]["frames"], json!([1, 2]));
         assert_eq!(
             poses["pairs"][1]["status"], "ok",
             "sampled frame 2 = source 4: {poses}"
         );
-        let (status, doc) = http_json(addr, "GET", "/openapi.json");
+        let (status, doc) = http_json(addr, "GET", "/openapi.json", "");
         assert_eq!(status, 200);
         assert_eq!(doc["openapi"], "3.1.0");
         let (status, docs) = http(addr, "GET", "/docs", &[], b"");
@@ -1215,9 +1252,9 @@ async fn real_listener_serves_an_upload_events_docs_and_shuts_down_on_request() 
             status == 200 && docs.contains("/openapi.json") && !docs.contains("https://"),
             "docs must work offline"
         );
-        let (status, ready) = http_json(addr, "GET", "/readyz");
+        let (status, ready) = http_json(addr, "GET", "/readyz", "");
         assert_eq!((status, ready["status"].as_str()), (200, Some("ready")));
-        let (status, _) = http_json(addr, "DELETE", "/jobs");
+        let (status, _) = http_json(addr, "DELETE", "/jobs", &token);
         assert_eq!(status, 405);
     })
     .await;
@@ -1279,7 +1316,7 @@ fn serve_binary_exits_cleanly_on_sigterm() {
                 .expect("socket addr");
         }
     };
-    let (status, health) = http_json(addr, "GET", "/healthz");
+    let (status, health) = http_json(addr, "GET", "/healthz", "");
     assert_eq!((status, health["status"].as_str()), (200, Some("ok")));
     let killed = Command::new("kill")
         .args(["-TERM", &child.id().to_string()])
@@ -1437,5 +1474,381 @@ async fn synthetic_clip_served_auc_equals_the_pipeline_run_directly() {
         );
     }
     eprintln!("synthetic clip, SIFT + RANSAC via the service: {metrics}");
+    svc.stop().await;
+}
+
+// ---------------------------------------------------------------------------------------------
+// Hardening: tenancy, keys, idempotency, limits
+
+impl Svc {
+    /// `request` sent with `token` ("" sends no key at all).
+    async fn call_as(
+        &self,
+        token: &str,
+        request: axum::http::request::Builder,
+        body: Body,
+    ) -> (StatusCode, Value) {
+        let value = if token.is_empty() {
+            String::new()
+        } else {
+            bearer(token)
+        };
+        let request = request
+            .header("authorization", value)
+            .body(body)
+            .expect("request");
+        let (status, _, body) = self.call(request).await;
+        (status, body)
+    }
+
+    async fn get_as(&self, token: &str, path: &str) -> (StatusCode, Value) {
+        self.call_as(token, Request::get(path), Body::empty()).await
+    }
+
+    async fn upload_as(
+        &self,
+        token: &str,
+        parts: &[Part<'_>],
+        key: Option<&str>,
+    ) -> (StatusCode, Value) {
+        let (content_type, body) = multipart(parts);
+        let mut request = Request::post("/clips").header("content-type", content_type);
+        if let Some(key) = key {
+            request = request.header("idempotency-key", key);
+        }
+        self.call_as(token, request, Body::from(body)).await
+    }
+}
+
+fn zip_parts(frames: u32) -> Vec<Part<'static>> {
+    vec![
+        ("metadata", None, metadata(json!({}))),
+        ("frames", None, frames_zip(frames)),
+    ]
+}
+
+/// Guards: the `Caller` scope on every read and control route (fails if any handler reads or
+/// changes a job without the caller's fleet in the statement).
+async fn a_fleet_cannot_see_list_cancel_or_fetch_another_fleets_jobs(backend: Backend) {
+    let Some(mut svc) = Svc::start(backend, None).await else {
+        return;
+    };
+    let a = api_token(&svc.store, &Scope::Fleet("fleet-a".into())).await;
+    let b = api_token(&svc.store, &Scope::Fleet("fleet-b".into())).await;
+    let (s1, first) = svc
+        .upload_as(&a, &zip_parts(FRAMES), Some("same-key"))
+        .await;
+    let (s2, second) = svc.upload_as(&a, &zip_parts(3), None).await;
+    assert_eq!(
+        (s1, s2),
+        (StatusCode::ACCEPTED, StatusCode::ACCEPTED),
+        "{first} {second}"
+    );
+    let (job, clip) = (
+        first["job_id"].as_str().expect("job").to_string(),
+        first["clip_id"].as_str().expect("clip").to_string(),
+    );
+    let other = second["job_id"].as_str().expect("job").to_string();
+    // B cannot cancel A's queued job; A can cancel its own.
+    let (status, body) = svc
+        .call_as(
+            &b,
+            Request::post(format!("/jobs/{other}/cancel")),
+            Body::empty(),
+        )
+        .await;
+    assert_eq!(
+        (status, body["code"].as_str()),
+        (StatusCode::NOT_FOUND, Some("not_found")),
+        "{body}"
+    );
+    let (_, view) = svc.get_as(&a, &format!("/jobs/{other}")).await;
+    assert_eq!(view["status"], "queued", "B's cancel changed nothing");
+    let (status, view) = svc
+        .call_as(
+            &a,
+            Request::post(format!("/jobs/{other}/cancel")),
+            Body::empty(),
+        )
+        .await;
+    assert_eq!(
+        (status, view["status"].as_str()),
+        (StatusCode::OK, Some("canceled"))
+    );
+    let (status, _) = svc
+        .call_as(
+            &b,
+            Request::post(format!("/jobs/{other}/retry")),
+            Body::empty(),
+        )
+        .await;
+    assert_eq!(status, StatusCode::NOT_FOUND);
+
+    svc.start_workers(table_factory(None), 2);
+    assert_eq!(svc.wait_final(&job).await["status"], "succeeded");
+    let private = [
+        format!("/jobs/{job}"),
+        format!("/jobs/{job}/poses"),
+        format!("/jobs/{job}/matches?pair=0"),
+        format!("/jobs/{job}/metrics"),
+        format!("/jobs/{job}/events"),
+        format!("/clips/{clip}"),
+    ];
+    for path in &private {
+        let (status, body) = svc.get_as(&b, path).await;
+        assert_eq!(
+            (status, body["code"].as_str()),
+            (StatusCode::NOT_FOUND, Some("not_found")),
+            "fleet B reads {path}: {body}"
+        );
+        // Exactly what an id that does not exist answers: nothing tells B the job exists.
+        let unknown = path
+            .replace(&job, &uuid::Uuid::now_v7().to_string())
+            .replace(&clip, &uuid::Uuid::now_v7().to_string());
+        let (status, _) = svc.get_as(&b, &unknown).await;
+        assert_eq!(status, StatusCode::NOT_FOUND, "{unknown}");
+    }
+    for path in &private[..3] {
+        let (status, body) = svc.get_as(&a, path).await;
+        assert_eq!(status, StatusCode::OK, "fleet A reads {path}: {body}");
+    }
+    let (_, page) = svc.get_as(&b, "/jobs").await;
+    assert_eq!(page["jobs"], json!([]), "B lists nothing of A's");
+    let (_, page) = svc.get_as(&a, "/jobs").await;
+    assert_eq!(page["jobs"].as_array().map(Vec::len), Some(2));
+    let (_, page) = svc.get_as(&svc.token, "/jobs").await;
+    assert_eq!(
+        page["jobs"].as_array().map(Vec::len),
+        Some(2),
+        "the back office sees all"
+    );
+    // Idempotency keys are per fleet: B's upload with A's key is B's own new clip.
+    let (status, theirs) = svc
+        .upload_as(&b, &zip_parts(FRAMES), Some("same-key"))
+        .await;
+    assert_eq!(status, StatusCode::ACCEPTED);
+    assert_ne!(theirs["clip_id"], first["clip_id"]);
+    svc.stop().await;
+}
+
+/// Guards: the `Caller` extractor on every private route and the revocation check.
+async fn missing_unknown_and_revoked_keys_are_401_and_store_nothing(backend: Backend) {
+    let Some(svc) = Svc::start(backend, None).await else {
+        return;
+    };
+    let (key, token) = svc
+        .store
+        .create_api_key(&Scope::Fleet("fleet-a".into()), None)
+        .await
+        .expect("key");
+    let (status, created) = svc.upload_as(&token, &zip_parts(3), None).await;
+    assert_eq!(status, StatusCode::ACCEPTED, "{created}");
+    let job = created["job_id"].as_str().expect("job").to_string();
+    svc.store.revoke_api_key(key.id).await.expect("revoke");
+    let routes = [
+        ("GET", format!("/jobs/{job}")),
+        ("GET", format!("/jobs/{job}/poses")),
+        ("GET", format!("/jobs/{job}/matches?pair=0")),
+        ("GET", format!("/jobs/{job}/metrics")),
+        ("GET", format!("/jobs/{job}/events")),
+        ("GET", "/jobs".to_string()),
+        (
+            "GET",
+            format!("/clips/{}", created["clip_id"].as_str().expect("clip")),
+        ),
+        ("POST", format!("/jobs/{job}/cancel")),
+        ("POST", format!("/jobs/{job}/retry")),
+        ("POST", "/clips".to_string()),
+    ];
+    for (token, expected) in [
+        ("", "missing API key"),
+        ("dpk_0000", "unknown API key"),
+        (token.as_str(), "has been revoked"),
+    ] {
+        for (method, path) in &routes {
+            let request = Request::builder().method(*method).uri(path);
+            let (status, body) = svc.call_as(token, request, Body::empty()).await;
+            assert_eq!(
+                (status, body["code"].as_str()),
+                (StatusCode::UNAUTHORIZED, Some("unauthorized")),
+                "{method} {path} with `{token}`: {body}"
+            );
+            let message = body["message"].as_str().unwrap_or_default();
+            assert!(message.contains(expected), "{method} {path}: {message}");
+        }
+    }
+    let (status, _) = svc.upload_as("", &zip_parts(3), None).await;
+    assert_eq!(status, StatusCode::UNAUTHORIZED);
+    assert_eq!(svc.clip_dirs(), 1, "a refused upload stores nothing");
+    let (_, view) = svc.get(&format!("/jobs/{job}")).await;
+    assert_eq!(view["status"], "queued", "no 401 request changed the job");
+    // Operational routes stay open.
+    for path in ["/healthz", "/readyz", "/openapi.json", "/docs", "/metrics"] {
+        let (status, _) = svc.get_as("", path).await;
+        assert_eq!(status, StatusCode::OK, "{path}");
+    }
+    svc.stop().await;
+}
+
+/// Guards: the request fingerprint compared under the same idempotency key.
+async fn idempotency_key_reused_with_different_content_is_422(backend: Backend) {
+    let Some(svc) = Svc::start(backend, None).await else {
+        return;
+    };
+    let (status, _, first) = svc.upload(&zip_parts(3), Some("k-7")).await;
+    assert_eq!(status, StatusCode::ACCEPTED);
+    let (status, _, again) = svc.upload(&zip_parts(3), Some("k-7")).await;
+    assert_eq!((status, &again), (StatusCode::ACCEPTED, &first));
+    let changed: [Vec<Part<'static>>; 2] = [
+        zip_parts(4),
+        vec![
+            ("metadata", None, metadata(json!({"vehicle_id": "car-9"}))),
+            ("frames", None, frames_zip(3)),
+        ],
+    ];
+    for parts in changed {
+        let (status, _, body) = svc.upload(&parts, Some("k-7")).await;
+        assert_eq!(
+            (status, body["code"].as_str()),
+            (
+                StatusCode::UNPROCESSABLE_ENTITY,
+                Some("idempotency_key_reused")
+            ),
+            "{body}"
+        );
+        let message = body["message"].as_str().unwrap_or_default();
+        assert!(
+            message.contains("k-7") && message.contains(first["clip_id"].as_str().unwrap_or("?")),
+            "{message}"
+        );
+    }
+    assert_eq!(
+        svc.clip_dirs(),
+        1,
+        "refused retries keep none of their files"
+    );
+    svc.stop().await;
+}
+
+/// Guards: the body limit on `POST /clips` and the frame-count check at ingest.
+async fn upload_size_and_frame_count_limits_name_the_limit(backend: Backend) {
+    let Some(mut svc) = Svc::start(backend, None).await else {
+        return;
+    };
+    svc.state.decode_limits.max_frames = 4;
+    let (status, _, body) = svc.upload(&zip_parts(5), None).await;
+    assert_eq!(
+        (status, body["code"].as_str()),
+        (StatusCode::BAD_REQUEST, Some("invalid_field")),
+        "{body}"
+    );
+    assert_eq!(
+        body["message"],
+        "frames: 5 frames after sampling; the limit is 4"
+    );
+    let (status, _, body) = svc.upload(&zip_parts(4), None).await;
+    assert_eq!(status, StatusCode::ACCEPTED, "at the limit is fine: {body}");
+    svc.state.max_upload_bytes = 300;
+    let (status, _, body) = svc.upload(&zip_parts(5), None).await;
+    assert_eq!(
+        (status, body["code"].as_str()),
+        (StatusCode::PAYLOAD_TOO_LARGE, Some("payload_too_large")),
+        "{body}"
+    );
+    assert_eq!(svc.clip_dirs(), 1);
+    svc.stop().await;
+}
+
+/// A request body whose chunks the test hands over one by one; dropping the sender ends it.
+fn streamed_body() -> (
+    futures::channel::mpsc::Sender<Result<Vec<u8>, std::io::Error>>,
+    Body,
+) {
+    let (tx, rx) = futures::channel::mpsc::channel(0);
+    (tx, Body::from_stream(rx))
+}
+
+/// Guards: `UploadSlots` in `create_clip`.
+async fn uploads_in_flight_per_key_are_capped_with_429(backend: Backend) {
+    let Some(mut svc) = Svc::start(backend, None).await else {
+        return;
+    };
+    svc.state = svc.state.clone().with_limits(api::limits::ApiLimits {
+        max_uploads_per_key: 1,
+        ..api::limits::ApiLimits::default()
+    });
+    let (content_type, body) = multipart(&zip_parts(3));
+    let (mut tx, streamed) = streamed_body();
+    let request = Request::post("/clips")
+        .header("content-type", content_type)
+        .header("authorization", bearer(&svc.token))
+        .body(streamed)
+        .expect("request");
+    let router = api::router(svc.state.clone());
+    let slow = tokio::spawn(router.oneshot(request));
+    use futures::SinkExt;
+    let half = body.len() / 2;
+    tx.send(Ok(body[..10].to_vec())).await.expect("chunk");
+    // With a zero-buffer channel this returns once the handler has taken the first chunk, i.e.
+    // after it took its upload slot.
+    tx.send(Ok(body[10..half].to_vec())).await.expect("chunk");
+    let (status, _, refused) = svc.upload(&zip_parts(3), None).await;
+    assert_eq!(
+        (status, refused["code"].as_str()),
+        (StatusCode::TOO_MANY_REQUESTS, Some("too_many_requests")),
+        "{refused}"
+    );
+    assert!(refused["message"]
+        .as_str()
+        .unwrap_or_default()
+        .contains("1 uploads in flight"));
+    let other = api_token(&svc.store, &Scope::Fleet("fleet-b".into())).await;
+    let (status, body_b) = svc.upload_as(&other, &zip_parts(3), None).await;
+    assert_eq!(
+        status,
+        StatusCode::ACCEPTED,
+        "another key is not limited: {body_b}"
+    );
+    tx.send(Ok(body[half..].to_vec())).await.expect("chunk");
+    drop(tx);
+    let finished = slow.await.expect("join").expect("router");
+    assert_eq!(finished.status(), StatusCode::ACCEPTED);
+    let (status, _, again) = svc.upload(&zip_parts(3), None).await;
+    assert_eq!(status, StatusCode::ACCEPTED, "the slot came back: {again}");
+    svc.stop().await;
+}
+
+/// Guards: the upload timeout layer on `POST /clips` (and the temp-file guard behind it).
+async fn a_stalled_upload_times_out_with_408_and_leaves_no_file(backend: Backend) {
+    let Some(mut svc) = Svc::start(backend, None).await else {
+        return;
+    };
+    svc.state = svc.state.clone().with_limits(api::limits::ApiLimits {
+        upload_timeout: Duration::from_millis(300),
+        ..api::limits::ApiLimits::default()
+    });
+    let (content_type, body) = multipart(&zip_parts(3));
+    let (mut tx, streamed) = streamed_body();
+    // Queued without waiting for the receiver (a zero-buffer send would wait for the handler).
+    tx.try_send(Ok(body[..body.len() / 2].to_vec()))
+        .expect("chunk");
+    let request = Request::post("/clips")
+        .header("content-type", content_type)
+        .body(streamed)
+        .expect("request");
+    let started = Instant::now();
+    let (status, _, answer) = svc.call(request).await;
+    assert_eq!(
+        (status, answer["code"].as_str()),
+        (StatusCode::REQUEST_TIMEOUT, Some("request_timeout")),
+        "{answer}"
+    );
+    assert!(started.elapsed() < Duration::from_secs(10));
+    drop(tx);
+    assert_eq!(svc.clip_dirs(), 0);
+    let temps = std::fs::read_dir(svc.blobs.root().join("tmp"))
+        .map(|d| d.count())
+        .unwrap_or(0);
+    assert_eq!(temps, 0, "the half-received temp file was deleted");
     svc.stop().await;
 }

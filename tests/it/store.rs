@@ -14,7 +14,7 @@ use serde_json::json;
 
 use dashpose::blobs::{BlobKey, Blobs};
 use dashpose::domain::{
-    ClipId, JobId, JobStatus, NewTask, PairResult, TaskId, TaskKind, TaskState, UnixMillis,
+    ClipId, JobId, JobStatus, NewTask, PairResult, Scope, TaskId, TaskKind, TaskState, UnixMillis,
 };
 use dashpose::queue::{sweep_orphans, Queue, QueueConfig, SweepReport};
 use dashpose::store::{
@@ -25,6 +25,8 @@ use dashpose::store::{
 /// The lease the tests claim with; the manual clock is moved past it to expire one.
 const LEASE: Duration = Duration::from_secs(30);
 const START: UnixMillis = UnixMillis(1_800_000_000_000);
+/// Reads in this suite are the queue's own, across fleets; fleet scoping has its own test.
+const BO: Scope = Scope::BackOffice;
 
 /// One test's database: the URL every "process" connects to and the clock they share.
 struct Ctx {
@@ -127,6 +129,10 @@ both!(
     orphan_sweep_removes_only_unreferenced_old_blobs,
     local_enqueue_wakes_a_waiter_in_the_same_process,
     heartbeat_helper_reports_a_lost_lease,
+    fleet_scope_hides_other_fleets_rows_everywhere,
+    api_keys_are_stored_by_digest_and_revocable,
+    idempotency_key_with_different_content_is_refused,
+    finalize_completed_twice_keeps_the_first_result,
 );
 
 #[tokio::test]
@@ -144,7 +150,7 @@ async fn sqlite_in_memory_and_missing_directories_work() {
             .unwrap();
         // A second pooled connection would see an empty in-memory database: there is one.
         assert!(
-            store.get_job(created.job.id).await.unwrap().is_some(),
+            store.get_job(&BO, created.job.id).await.unwrap().is_some(),
             "{url}"
         );
         store.migrate().await.expect("migrating twice is a no-op");
@@ -176,6 +182,7 @@ fn new_clip(key: Option<&str>, vehicle: &str) -> NewClip {
         blob_path: format!("clips/{id}"),
         frame_count: None,
         idempotency_key: key.map(str::to_owned),
+        request_sha256: None,
     }
 }
 
@@ -258,7 +265,7 @@ async fn create_clip_job_is_one_transaction_and_idempotent(ctx: Ctx) {
     assert_eq!(a.clip.created_at, START);
     assert_eq!(a.job.status, JobStatus::Queued);
     assert_eq!(a.job.clip_id, first.id);
-    let tasks = store.list_tasks(a.job.id).await.unwrap();
+    let tasks = store.list_tasks(&BO, a.job.id).await.unwrap();
     assert_eq!(tasks.len(), 1);
     assert_eq!(
         (tasks[0].kind, tasks[0].state),
@@ -272,9 +279,9 @@ async fn create_clip_job_is_one_transaction_and_idempotent(ctx: Ctx) {
     let b = store.create_clip_job(&retry, json!({}), 3).await.unwrap();
     assert!(!b.created);
     assert_eq!((b.clip.id, b.job.id), (a.clip.id, a.job.id));
-    assert!(store.get_clip(ClipId::new()).await.unwrap().is_none());
+    assert!(store.get_clip(&BO, ClipId::new()).await.unwrap().is_none());
     assert_eq!(
-        store.list_tasks(a.job.id).await.unwrap().len(),
+        store.list_tasks(&BO, a.job.id).await.unwrap().len(),
         1,
         "no second prepare task"
     );
@@ -299,10 +306,13 @@ async fn create_clip_job_is_one_transaction_and_idempotent(ctx: Ctx) {
         .unwrap();
     assert!(c.created && d.created && c.job.id != d.job.id);
 
-    assert_eq!(store.get_clip(a.clip.id).await.unwrap().unwrap(), a.clip);
-    assert_eq!(store.get_job(a.job.id).await.unwrap().unwrap(), a.job);
     assert_eq!(
-        store.jobs_of_clip(a.clip.id).await.unwrap(),
+        store.get_clip(&BO, a.clip.id).await.unwrap().unwrap(),
+        a.clip
+    );
+    assert_eq!(store.get_job(&BO, a.job.id).await.unwrap().unwrap(), a.job);
+    assert_eq!(
+        store.jobs_of_clip(&BO, a.clip.id).await.unwrap(),
         vec![a.job.clone()]
     );
     assert!(store.clip_exists(a.clip.id).await.unwrap());
@@ -316,7 +326,7 @@ async fn a_job_runs_prepare_pairs_finalize_to_success(ctx: Ctx) {
     assert_eq!(prepare.lease.attempt, 1);
     assert_eq!(prepare.task.locked_by.as_deref(), Some("w1"));
     assert_eq!(prepare.task.lease_expires_at, Some(START.plus(LEASE)));
-    let running = ctx.store.get_job(job).await.unwrap().unwrap();
+    let running = ctx.store.get_job(&BO, job).await.unwrap().unwrap();
     assert_eq!(
         (running.status, running.stage),
         (JobStatus::Running, Some(TaskKind::Prepare))
@@ -335,9 +345,14 @@ async fn a_job_runs_prepare_pairs_finalize_to_success(ctx: Ctx) {
             job_succeeded: false
         }
     );
-    let job_row = ctx.store.get_job(job).await.unwrap().unwrap();
+    let job_row = ctx.store.get_job(&BO, job).await.unwrap().unwrap();
     assert_eq!((job_row.progress.done, job_row.progress.total), (0, 6));
-    let clip = ctx.store.get_clip(job_row.clip_id).await.unwrap().unwrap();
+    let clip = ctx
+        .store
+        .get_clip(&BO, job_row.clip_id)
+        .await
+        .unwrap()
+        .unwrap();
     assert_eq!(clip.frame_count, Some(11));
 
     for batch in 0..3 {
@@ -362,7 +377,7 @@ async fn a_job_runs_prepare_pairs_finalize_to_success(ctx: Ctx) {
             "finalize comes after the last batch only"
         );
     }
-    let progress = ctx.store.get_job(job).await.unwrap().unwrap().progress;
+    let progress = ctx.store.get_job(&BO, job).await.unwrap().unwrap().progress;
     assert_eq!((progress.done, progress.total), (6, 6));
 
     let finalize = claim_kind(&queue, TaskKind::Finalize).await;
@@ -385,20 +400,20 @@ async fn a_job_runs_prepare_pairs_finalize_to_success(ctx: Ctx) {
         "nothing left to claim"
     );
 
-    let done = ctx.store.get_job(job).await.unwrap().unwrap();
+    let done = ctx.store.get_job(&BO, job).await.unwrap().unwrap();
     assert_eq!(done.status, JobStatus::Succeeded);
     assert_eq!(done.metrics, Some(json!({"auc5": 0.5})));
     assert_eq!(done.trajectory, Some(json!([[0, 0, 0]])));
     assert_eq!(done.timings, Some(json!({"total_ms": 99})));
     assert_eq!(done.finished_at, Some(START));
-    let results = ctx.store.pair_results(job).await.unwrap();
+    let results = ctx.store.pair_results(&BO, job).await.unwrap();
     let indices: Vec<u32> = results.iter().map(|r| r.pair_index).collect();
     assert_eq!(indices, vec![0, 1, 2, 3, 4, 5]);
     assert_eq!(
-        ctx.store.pair_result(job, 4).await.unwrap().unwrap(),
+        ctx.store.pair_result(&BO, job, 4).await.unwrap().unwrap(),
         results[4]
     );
-    let tasks = ctx.store.list_tasks(job).await.unwrap();
+    let tasks = ctx.store.list_tasks(&BO, job).await.unwrap();
     assert!(tasks
         .iter()
         .all(|t| t.state == TaskState::Done && t.attempts == 1));
@@ -427,7 +442,7 @@ async fn prepare_without_pairs_goes_straight_to_finalize(ctx: Ctx) {
         .unwrap()
         .counted());
     assert_eq!(
-        ctx.store.get_job(job).await.unwrap().unwrap().status,
+        ctx.store.get_job(&BO, job).await.unwrap().unwrap().status,
         JobStatus::Succeeded
     );
 }
@@ -446,7 +461,7 @@ async fn expired_lease_is_requeued_with_the_attempt_counted_and_the_stale_holder
     ctx.clock.advance(Duration::from_secs(2));
     let reaped = w2.reap().await.unwrap();
     assert_eq!((reaped.requeued, reaped.failed), (1, 0));
-    let task = &ctx.store.list_tasks(job).await.unwrap()[0];
+    let task = &ctx.store.list_tasks(&BO, job).await.unwrap()[0];
     assert_eq!(task.state, TaskState::Queued);
     assert!(task
         .last_error
@@ -471,7 +486,7 @@ async fn expired_lease_is_requeued_with_the_attempt_counted_and_the_stale_holder
     );
     assert!(!w1.release(&stale.lease).await.unwrap());
     assert_eq!(
-        ctx.store.list_tasks(job).await.unwrap().len(),
+        ctx.store.list_tasks(&BO, job).await.unwrap().len(),
         1,
         "stale completion wrote nothing"
     );
@@ -486,7 +501,7 @@ async fn expired_lease_is_requeued_with_the_attempt_counted_and_the_stale_holder
         .await
         .unwrap()
         .counted());
-    assert_eq!(ctx.store.list_tasks(job).await.unwrap().len(), 3);
+    assert_eq!(ctx.store.list_tasks(&BO, job).await.unwrap().len(), 3);
 }
 
 async fn heartbeats_keep_a_lease_alive(ctx: Ctx) {
@@ -534,14 +549,14 @@ async fn capped_attempts_fail_the_job_with_the_last_error(ctx: Ctx) {
         FailOutcome::JobFailed
     );
 
-    let failed = ctx.store.get_job(job).await.unwrap().unwrap();
+    let failed = ctx.store.get_job(&BO, job).await.unwrap().unwrap();
     assert_eq!(failed.status, JobStatus::Failed);
     let error = failed.error.unwrap();
     assert!(
         error.contains("ffmpeg: disk full") && error.contains("attempt 2"),
         "{error}"
     );
-    let task = &ctx.store.list_tasks(job).await.unwrap()[0];
+    let task = &ctx.store.list_tasks(&BO, job).await.unwrap()[0];
     assert_eq!(task.state, TaskState::Failed);
     assert_eq!(task.last_error.as_deref(), Some("ffmpeg: disk full"));
     ctx.clock.advance(Duration::from_secs(3600));
@@ -555,7 +570,7 @@ async fn last_attempt_expiring_fails_the_job(ctx: Ctx) {
     ctx.clock.advance(LEASE * 2);
     let reaped = queue.reap().await.unwrap();
     assert_eq!((reaped.requeued, reaped.failed), (0, 1));
-    let failed = ctx.store.get_job(job).await.unwrap().unwrap();
+    let failed = ctx.store.get_job(&BO, job).await.unwrap().unwrap();
     assert_eq!(failed.status, JobStatus::Failed);
     assert!(failed.error.unwrap().contains("expired"));
 }
@@ -591,13 +606,13 @@ async fn non_retryable_failure_fails_the_job_and_its_open_tasks(ctx: Ctx) {
         queue.complete(&other.lease, &done).await.unwrap(),
         CompleteOutcome::LeaseLost
     );
-    assert!(ctx.store.pair_results(job).await.unwrap().is_empty());
-    let tasks = ctx.store.list_tasks(job).await.unwrap();
+    assert!(ctx.store.pair_results(&BO, job).await.unwrap().is_empty());
+    let tasks = ctx.store.list_tasks(&BO, job).await.unwrap();
     let open = tasks
         .iter()
         .filter(|t| matches!(t.state, TaskState::Queued | TaskState::Leased));
     assert_eq!(open.count(), 0);
-    let job_row = ctx.store.get_job(job).await.unwrap().unwrap();
+    let job_row = ctx.store.get_job(&BO, job).await.unwrap().unwrap();
     assert!(job_row.error.unwrap().contains("out of range"));
 }
 
@@ -649,7 +664,7 @@ async fn retry_resumes_a_failed_job_without_redoing_stored_pairs(ctx: Ctx) {
         .await
         .unwrap();
     assert_eq!(
-        ctx.store.get_job(job).await.unwrap().unwrap().status,
+        ctx.store.get_job(&BO, job).await.unwrap().unwrap().status,
         JobStatus::Failed
     );
 
@@ -679,10 +694,10 @@ async fn retry_resumes_a_failed_job_without_redoing_stored_pairs(ctx: Ctx) {
         .complete(&finalize.lease, &Completion::default())
         .await
         .unwrap();
-    let done = ctx.store.get_job(job).await.unwrap().unwrap();
+    let done = ctx.store.get_job(&BO, job).await.unwrap().unwrap();
     assert_eq!(done.status, JobStatus::Succeeded);
     assert_eq!((done.progress.done, done.progress.total), (4, 4));
-    assert_eq!(ctx.store.pair_results(job).await.unwrap().len(), 4);
+    assert_eq!(ctx.store.pair_results(&BO, job).await.unwrap().len(), 4);
 
     match queue.retry_job(job).await {
         Err(StoreError::InvalidTransition {
@@ -750,7 +765,7 @@ async fn a_pair_is_stored_once_even_when_two_tasks_carry_it(ctx: Ctx) {
             ..
         }
     ));
-    let stored = ctx.store.pair_results(job).await.unwrap();
+    let stored = ctx.store.pair_results(&BO, job).await.unwrap();
     assert_eq!(stored.len(), 1);
     assert_eq!(
         stored[0].result,
@@ -758,7 +773,13 @@ async fn a_pair_is_stored_once_even_when_two_tasks_carry_it(ctx: Ctx) {
         "the first stored result stays"
     );
     assert_eq!(
-        ctx.store.get_job(job).await.unwrap().unwrap().progress.done,
+        ctx.store
+            .get_job(&BO, job)
+            .await
+            .unwrap()
+            .unwrap()
+            .progress
+            .done,
         1
     );
 }
@@ -773,24 +794,32 @@ async fn jobs_list_by_status_and_vehicle_with_a_cursor(ctx: Ctx) {
             .await;
         ids.push(created.unwrap().job.id);
     }
-    ctx.store.cancel_job(ids[1]).await.unwrap();
+    ctx.store.cancel_job(&BO, ids[1]).await.unwrap();
 
     let page = |before, limit| JobFilter {
         before,
         limit,
         ..JobFilter::default()
     };
-    let first = ctx.store.list_jobs(&page(None, 2)).await.unwrap();
+    let first = ctx.store.list_jobs(&BO, &page(None, 2)).await.unwrap();
     assert_eq!(
         first.iter().map(|j| j.id).collect::<Vec<_>>(),
         vec![ids[4], ids[3]]
     );
-    let second = ctx.store.list_jobs(&page(Some(ids[3]), 2)).await.unwrap();
+    let second = ctx
+        .store
+        .list_jobs(&BO, &page(Some(ids[3]), 2))
+        .await
+        .unwrap();
     assert_eq!(
         second.iter().map(|j| j.id).collect::<Vec<_>>(),
         vec![ids[2], ids[1]]
     );
-    let last = ctx.store.list_jobs(&page(Some(ids[1]), 2)).await.unwrap();
+    let last = ctx
+        .store
+        .list_jobs(&BO, &page(Some(ids[1]), 2))
+        .await
+        .unwrap();
     assert_eq!(last.iter().map(|j| j.id).collect::<Vec<_>>(), vec![ids[0]]);
 
     let even = JobFilter {
@@ -798,7 +827,7 @@ async fn jobs_list_by_status_and_vehicle_with_a_cursor(ctx: Ctx) {
         limit: 10,
         ..JobFilter::default()
     };
-    let even = ctx.store.list_jobs(&even).await.unwrap();
+    let even = ctx.store.list_jobs(&BO, &even).await.unwrap();
     assert_eq!(
         even.iter().map(|j| j.id).collect::<Vec<_>>(),
         vec![ids[4], ids[2], ids[0]]
@@ -808,7 +837,7 @@ async fn jobs_list_by_status_and_vehicle_with_a_cursor(ctx: Ctx) {
         limit: 10,
         ..JobFilter::default()
     };
-    let canceled = ctx.store.list_jobs(&canceled).await.unwrap();
+    let canceled = ctx.store.list_jobs(&BO, &canceled).await.unwrap();
     assert_eq!(
         canceled.iter().map(|j| j.id).collect::<Vec<_>>(),
         vec![ids[1]]
@@ -844,7 +873,14 @@ async fn run_worker(
     let mut abandoned = Vec::new();
     loop {
         let Some(claimed) = queue.claim().await.expect("claim") else {
-            if store.get_job(job).await.unwrap().unwrap().status.is_final() {
+            if store
+                .get_job(&BO, job)
+                .await
+                .unwrap()
+                .unwrap()
+                .status
+                .is_final()
+            {
                 return abandoned;
             }
             tokio::time::sleep(Duration::from_millis(2)).await;
@@ -918,17 +954,17 @@ async fn concurrent_workers(ctx: Ctx, workers: usize, crash_rate: f64) {
         reaper.abort();
     }
 
-    let done = ctx.store.get_job(job).await.unwrap().unwrap();
+    let done = ctx.store.get_job(&BO, job).await.unwrap().unwrap();
     assert_eq!(done.status, JobStatus::Succeeded, "{:?}", done.error);
     assert_eq!((done.progress.done, done.progress.total), (48, 48));
-    let results = ctx.store.pair_results(job).await.unwrap();
+    let results = ctx.store.pair_results(&BO, job).await.unwrap();
     let indices: HashSet<u32> = results.iter().map(|r| r.pair_index).collect();
     assert_eq!(
         (results.len(), indices.len()),
         (48, 48),
         "each pair exactly once"
     );
-    let tasks = ctx.store.list_tasks(job).await.unwrap();
+    let tasks = ctx.store.list_tasks(&BO, job).await.unwrap();
     assert_eq!(tasks.len(), 1 + 24 + 1);
     let ledger = ledger.lock().unwrap().clone();
     for task in &tasks {
@@ -1089,5 +1125,216 @@ async fn heartbeat_helper_reports_a_lost_lease(ctx: Ctx) {
     assert!(
         heartbeat.lost(),
         "the next heartbeat after the cancel reports the loss"
+    );
+}
+
+// ---------------------------------------------------------------------------------------------
+// Tenancy, keys, idempotency fingerprints, finalize races
+
+/// A clip of `fleet` with one finished pair, so every kind of read has a row to hide.
+async fn fleet_job_with_a_pair(ctx: &Ctx, fleet: &str) -> (ClipId, JobId) {
+    let mut clip = new_clip(None, "car-1");
+    clip.fleet = Some(fleet.to_owned());
+    let created = ctx
+        .store
+        .create_clip_job(&clip, json!({}), 3)
+        .await
+        .unwrap();
+    let queue = ctx.queue(&format!("w-{fleet}"));
+    let prepare = claim_kind(&queue, TaskKind::Prepare).await;
+    queue
+        .complete(&prepare.lease, &prepared(1, 1))
+        .await
+        .unwrap();
+    let pairs = claim_kind(&queue, TaskKind::Pairs).await;
+    let completion = Completion {
+        pair_results: results_for(created.job.id, &pairs.task.payload),
+        ..Completion::default()
+    };
+    queue.complete(&pairs.lease, &completion).await.unwrap();
+    // Finish the job, so the next fleet's worker claims its own prepare (oldest job first).
+    let finalize = claim_kind(&queue, TaskKind::Finalize).await;
+    queue
+        .complete(&finalize.lease, &Completion::default())
+        .await
+        .unwrap();
+    (created.clip.id, created.job.id)
+}
+
+async fn fleet_scope_hides_other_fleets_rows_everywhere(ctx: Ctx) {
+    let (clip_a, job_a) = fleet_job_with_a_pair(&ctx, "fleet-a").await;
+    let (_, job_b) = fleet_job_with_a_pair(&ctx, "fleet-b").await;
+    let (a, b) = (
+        Scope::Fleet("fleet-a".into()),
+        Scope::Fleet("fleet-b".into()),
+    );
+    let store = &ctx.store;
+    assert_eq!(
+        store
+            .get_job(&a, job_a)
+            .await
+            .unwrap()
+            .unwrap()
+            .fleet
+            .as_deref(),
+        Some("fleet-a"),
+        "jobs carry their clip's fleet"
+    );
+    assert!(store.get_job(&b, job_a).await.unwrap().is_none());
+    assert!(store.get_clip(&b, clip_a).await.unwrap().is_none());
+    assert!(store.get_clip(&a, clip_a).await.unwrap().is_some());
+    assert!(store.jobs_of_clip(&b, clip_a).await.unwrap().is_empty());
+    assert!(store.list_tasks(&b, job_a).await.unwrap().is_empty());
+    assert!(!store.list_tasks(&a, job_a).await.unwrap().is_empty());
+    assert!(store.pair_results(&b, job_a).await.unwrap().is_empty());
+    assert_eq!(store.pair_results(&a, job_a).await.unwrap().len(), 1);
+    assert!(store.pair_result(&b, job_a, 0).await.unwrap().is_none());
+    assert!(store.pair_result(&a, job_a, 0).await.unwrap().is_some());
+    let listed = |jobs: Vec<dashpose::domain::Job>| jobs.iter().map(|j| j.id).collect::<Vec<_>>();
+    let filter = JobFilter::default();
+    assert_eq!(
+        listed(store.list_jobs(&a, &filter).await.unwrap()),
+        vec![job_a]
+    );
+    assert_eq!(
+        listed(store.list_jobs(&b, &filter).await.unwrap()),
+        vec![job_b]
+    );
+    assert_eq!(store.list_jobs(&BO, &filter).await.unwrap().len(), 2);
+    // Control: another fleet's job is "not found", exactly like an unknown id; its own fleet
+    // gets the real answer (a succeeded job can be neither canceled nor retried).
+    for result in [
+        store.cancel_job(&b, job_a).await,
+        store.retry_job(&b, job_a).await,
+    ] {
+        assert!(
+            matches!(result, Err(StoreError::NotFound { .. })),
+            "{result:?}"
+        );
+    }
+    for result in [
+        store.cancel_job(&a, job_a).await,
+        store.retry_job(&a, job_a).await,
+    ] {
+        assert!(
+            matches!(result, Err(StoreError::InvalidTransition { .. })),
+            "{result:?}"
+        );
+    }
+    assert_eq!(
+        store.get_job(&BO, job_a).await.unwrap().unwrap().status,
+        JobStatus::Succeeded
+    );
+}
+
+async fn api_keys_are_stored_by_digest_and_revocable(ctx: Ctx) {
+    let store = &ctx.store;
+    let fleet = Scope::Fleet("fleet-a".into());
+    let (key, token) = store.create_api_key(&fleet, Some("depot 4")).await.unwrap();
+    let (office, office_token) = store.create_api_key(&BO, None).await.unwrap();
+    assert_ne!(token, office_token);
+    assert_eq!(store.api_key_for_token(&token).await.unwrap().unwrap(), key);
+    assert_eq!(
+        store
+            .api_key_for_token(&office_token)
+            .await
+            .unwrap()
+            .unwrap()
+            .scope,
+        BO
+    );
+    assert!(store.api_key_for_token("dpk_nope").await.unwrap().is_none());
+    assert_eq!(
+        store.list_api_keys().await.unwrap(),
+        vec![key.clone(), office]
+    );
+    let revoked = store.revoke_api_key(key.id).await.unwrap();
+    assert!(!revoked.is_active());
+    assert_eq!(
+        store
+            .api_key_for_token(&token)
+            .await
+            .unwrap()
+            .unwrap()
+            .revoked_at,
+        revoked.revoked_at
+    );
+    assert!(matches!(
+        store.revoke_api_key(dashpose::domain::KeyId::new()).await,
+        Err(StoreError::NotFound { .. })
+    ));
+}
+
+async fn idempotency_key_with_different_content_is_refused(ctx: Ctx) {
+    let store = &ctx.store;
+    let mut first = new_clip(Some("k-1"), "car-1");
+    first.request_sha256 = Some("aa".into());
+    let a = store.create_clip_job(&first, json!({}), 3).await.unwrap();
+    let mut same = new_clip(Some("k-1"), "car-1");
+    same.request_sha256 = Some("aa".into());
+    let b = store.create_clip_job(&same, json!({}), 3).await.unwrap();
+    assert!(!b.created && b.job.id == a.job.id);
+    let mut different = new_clip(Some("k-1"), "car-1");
+    different.request_sha256 = Some("bb".into());
+    match store.create_clip_job(&different, json!({}), 3).await {
+        Err(StoreError::IdempotencyMismatch { key, clip }) => {
+            assert_eq!((key.as_str(), clip), ("k-1", a.clip.id));
+        }
+        other => panic!("expected IdempotencyMismatch, got {other:?}"),
+    }
+    assert_eq!(
+        store
+            .list_jobs(&BO, &JobFilter::default())
+            .await
+            .unwrap()
+            .len(),
+        1
+    );
+}
+
+/// A finalize whose lease expired and a second holder that finished it: the late first holder's
+/// completion changes nothing, and completing again (same holder) changes nothing either.
+async fn finalize_completed_twice_keeps_the_first_result(ctx: Ctx) {
+    let job = create_job(&ctx, 3).await;
+    let (w1, w2) = (ctx.queue("w1"), ctx.queue("w2"));
+    let prepare = claim_kind(&w1, TaskKind::Prepare).await;
+    w1.complete(&prepare.lease, &prepared(0, 0)).await.unwrap();
+    let slow = claim_kind(&w1, TaskKind::Finalize).await;
+    ctx.clock.advance(LEASE + Duration::from_secs(1));
+    assert_eq!(w2.reap().await.unwrap().requeued, 1);
+    let fast = claim_kind(&w2, TaskKind::Finalize).await;
+    let result = |n: u32| Completion {
+        trajectory: Some(json!([n])),
+        metrics: Some(json!({"auc5": n})),
+        ..Completion::default()
+    };
+    let first = w2.complete(&fast.lease, &result(1)).await.unwrap();
+    assert!(matches!(
+        first,
+        CompleteOutcome::Completed {
+            job_succeeded: true,
+            ..
+        }
+    ));
+    let finished = ctx.store.get_job(&BO, job).await.unwrap().unwrap();
+    assert_eq!(
+        w1.complete(&slow.lease, &result(2)).await.unwrap(),
+        CompleteOutcome::LeaseLost
+    );
+    assert_eq!(
+        w2.complete(&fast.lease, &result(3)).await.unwrap(),
+        CompleteOutcome::LeaseLost,
+        "a done task cannot be completed again"
+    );
+    let after = ctx.store.get_job(&BO, job).await.unwrap().unwrap();
+    assert_eq!(after, finished);
+    assert_eq!(after.trajectory, Some(json!([1])));
+    let finalizes = ctx.store.list_tasks(&BO, job).await.unwrap();
+    assert_eq!(
+        finalizes
+            .iter()
+            .filter(|t| t.kind == TaskKind::Finalize)
+            .count(),
+        1
     );
 }
