@@ -3,8 +3,12 @@
 //! clip is a short synthetic drive with ground truth (`support::SyntheticClip`), uploaded over
 //! HTTP like a fleet client does.
 //!
+//! The clip is uploaded with fleet A's key; pages are read with a back-office key (sees every
+//! fleet), fleet A's key (its own) and fleet B's (sees nothing of A: 404s, an empty list).
+//!
 //! Two tests: the pages and the match picture over plain HTTP (always run), and the same pages
-//! driven in headless Chromium through chromedriver with `fantoccini`. The browser test skips,
+//! driven in headless Chromium through chromedriver with `fantoccini`, logging in with the
+//! back-office key through the login form. The browser test skips,
 //! with a printed reason, only when Chromium or chromedriver is absent and
 //! `DASHPOSE_REQUIRE_BROWSER` is unset; `scripts/test.sh` sets it, so CI always runs it (and
 //! `scripts/provision.sh` installs both). It writes screenshots of the job and pair pages to
@@ -20,10 +24,11 @@ use axum::http::{HeaderMap, Request, StatusCode};
 use serde_json::{json, Value};
 
 use dashpose::api;
+use dashpose::domain::Scope;
 use dashpose::pipeline::PipelineConfig;
 use dashpose::worker::{pipeline_factory, WorkerConfig, WorkerPool};
 
-use crate::support::{app_state, multipart, SyntheticClip};
+use crate::support::{api_token, app_state, bearer, multipart, SyntheticClip};
 
 /// Frames of the synthetic clip: with gaps 1..=2, 2 * FRAMES - 3 pairs.
 const FRAMES: usize = 8;
@@ -44,6 +49,10 @@ type HttpClient =
 /// A running service: listener, workers, and the directory holding database and blobs.
 struct Served {
     addr: SocketAddr,
+    /// Tokens of a back-office key and of two fleets' keys.
+    back_office: String,
+    fleet_a: String,
+    fleet_b: String,
     client: HttpClient,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     server: tokio::task::JoinHandle<std::io::Result<()>>,
@@ -56,6 +65,9 @@ impl Served {
         let dir = tempfile::tempdir().expect("temp dir");
         let url = format!("sqlite://{}", dir.path().join("dashpose.db").display());
         let (store, blobs, state) = app_state(&url, dir.path()).await;
+        let back_office = api_token(&store, &Scope::BackOffice).await;
+        let fleet_a = api_token(&store, &Scope::Fleet("fleet-a".into())).await;
+        let fleet_b = api_token(&store, &Scope::Fleet("fleet-b".into())).await;
         let config = WorkerConfig {
             threads: 2,
             poll: Duration::from_millis(50),
@@ -77,6 +89,9 @@ impl Served {
                 .build_http();
         Served {
             addr,
+            back_office,
+            fleet_a,
+            fleet_b,
             client,
             stop: Some(stop),
             server,
@@ -106,11 +121,35 @@ impl Served {
         (parts.status, parts.headers, bytes.to_vec())
     }
 
+    /// `GET` with the back-office key.
     async fn get(&self, path: &str) -> (StatusCode, HeaderMap, Vec<u8>) {
-        let request = Request::get(self.url(path))
-            .body(Body::empty())
-            .expect("request");
-        self.request(request).await
+        self.get_as(Some(&self.back_office), path).await
+    }
+
+    async fn get_as(&self, token: Option<&str>, path: &str) -> (StatusCode, HeaderMap, Vec<u8>) {
+        let mut request = Request::get(self.url(path));
+        if let Some(token) = token {
+            request = request.header("authorization", bearer(token));
+        }
+        self.request(request.body(Body::empty()).expect("request"))
+            .await
+    }
+
+    async fn post_form(
+        &self,
+        path: &str,
+        form: &str,
+        cookie: Option<&str>,
+    ) -> (StatusCode, HeaderMap) {
+        let mut request = Request::post(self.url(path))
+            .header("content-type", "application/x-www-form-urlencoded");
+        if let Some(cookie) = cookie {
+            request = request.header("cookie", cookie);
+        }
+        let (status, headers, _) = self
+            .request(request.body(Body::from(form.to_string())).expect("request"))
+            .await;
+        (status, headers)
     }
 
     async fn get_json(&self, path: &str) -> Value {
@@ -119,7 +158,8 @@ impl Served {
         serde_json::from_slice(&body).expect("json")
     }
 
-    /// Uploads the synthetic clip with its ground truth, pairs at gaps 1..=2; returns the job id.
+    /// Uploads the synthetic clip with its ground truth, pairs at gaps 1..=2, with fleet A's key;
+    /// returns the job id.
     async fn upload(&self, clip: &SyntheticClip) -> String {
         let k = clip.intrinsics;
         let meta = json!({"intrinsics": {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy},
@@ -131,6 +171,7 @@ impl Served {
         ]);
         let request = Request::post(self.url("/clips"))
             .header("content-type", content_type)
+            .header("authorization", bearer(&self.fleet_a))
             .body(Body::from(body))
             .expect("request");
         let (status, _, body) = self.request(request).await;
@@ -264,6 +305,89 @@ async fn dashboard_pages_and_match_picture_over_http() {
     );
     let (status, _, _) = svc.get("/dashboard/jobs/not-a-uuid").await;
     assert_eq!(status, StatusCode::BAD_REQUEST);
+    // Scoping and login: the same keys and the same 404s as the JSON API.
+    let (status, _, body) = svc.get_as(None, "/dashboard").await;
+    assert_eq!(status, StatusCode::UNAUTHORIZED);
+    assert!(
+        text(&body).contains("id=\"login-key\""),
+        "a login form instead of the page"
+    );
+    let (status, _, body) = svc
+        .get_as(Some(&svc.fleet_a), &format!("/dashboard/jobs/{job}"))
+        .await;
+    assert_eq!(status, StatusCode::OK, "fleet A sees its own job");
+    assert!(
+        text(&body).contains("fleet fleet-a"),
+        "the page says who is looking"
+    );
+    let (_, _, body) = svc.get_as(Some(&svc.fleet_b), "/dashboard").await;
+    assert!(
+        !text(&body).contains(&job),
+        "fleet B's list has none of fleet A's jobs"
+    );
+    for path in [
+        format!("/dashboard/jobs/{job}"),
+        format!("/dashboard/jobs/{job}/pairs/0"),
+        png_path.clone(),
+    ] {
+        let (status, _, _) = svc.get_as(Some(&svc.fleet_b), &path).await;
+        assert_eq!(status, StatusCode::NOT_FOUND, "fleet B: {path}");
+    }
+    let (status, _, _) = svc.get_as(None, &png_path).await;
+    assert_eq!(status, StatusCode::UNAUTHORIZED);
+    let next = format!("/dashboard/jobs/{job}");
+    let (status, headers) = svc
+        .post_form(
+            "/dashboard/login",
+            &format!("key={}&next={next}", svc.back_office),
+            None,
+        )
+        .await;
+    assert_eq!(status, StatusCode::SEE_OTHER);
+    assert_eq!(headers["location"], next.as_str());
+    let set_cookie = headers["set-cookie"].to_str().expect("cookie");
+    assert!(
+        set_cookie.contains("HttpOnly") && set_cookie.contains("SameSite=Strict"),
+        "{set_cookie}"
+    );
+    let cookie = set_cookie
+        .split(';')
+        .next()
+        .expect("name=value")
+        .to_string();
+    let request = Request::get(svc.url(&next))
+        .header("cookie", &cookie)
+        .body(Body::empty())
+        .expect("request");
+    let (status, _, _) = svc.request(request).await;
+    assert_eq!(status, StatusCode::OK, "the cookie authenticates pages");
+    let (status, _) = svc
+        .post_form("/dashboard/login", "key=dpk_0000&next=/dashboard", None)
+        .await;
+    assert_eq!(
+        status,
+        StatusCode::UNAUTHORIZED,
+        "an unknown key is refused"
+    );
+    let (status, headers) = svc
+        .post_form(
+            "/dashboard/login",
+            &format!("key={}&next=//evil.example/", svc.back_office),
+            None,
+        )
+        .await;
+    assert_eq!(status, StatusCode::SEE_OTHER);
+    assert_eq!(
+        headers["location"], "/dashboard",
+        "no redirect off the site"
+    );
+    let (status, headers) = svc.post_form("/dashboard/logout", "", Some(&cookie)).await;
+    assert_eq!(status, StatusCode::SEE_OTHER);
+    assert!(headers["set-cookie"]
+        .to_str()
+        .unwrap_or("")
+        .contains("Max-Age=0"));
+
     let (status, headers, _) = svc.get("/dashboard/assets/app.js").await;
     assert_eq!(status, StatusCode::OK);
     assert!(headers["content-type"]
@@ -440,7 +564,18 @@ async fn browse(
     let job = svc.upload(clip).await;
     // The list is opened while the job runs: its row must turn `succeeded` by itself (events
     // stream, then one reload), without the test reloading.
+    // Without the cookie the list answers with the login form; logging in comes back to it.
     browser.goto(&svc.url("/dashboard")).await?;
+    browser
+        .find(Locator::Id("login-key"))
+        .await?
+        .send_keys(&svc.back_office)
+        .await?;
+    browser
+        .find(Locator::Id("login-submit"))
+        .await?
+        .click()
+        .await?;
     let row = format!("tr.job[data-job='{job}']");
     wait_for(
         browser,

@@ -61,9 +61,16 @@ function pairPage() {
   });
 }
 
+// A login form shown in place of a page brings the browser back to that page afterwards.
+function loginPage() {
+  const next = document.getElementById("login-next");
+  if (next && location.pathname !== "/dashboard/login") next.value = location.pathname + location.search;
+}
+
 document.addEventListener("DOMContentLoaded", () => {
   const page = document.body.dataset.page;
-  if (page === "jobs") jobsPage();
+  if (page === "login") loginPage();
+  else if (page === "jobs") jobsPage();
   else if (page === "job") jobPage();
   else if (page === "pair") pairPage();
 });
