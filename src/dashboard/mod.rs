@@ -326,8 +326,8 @@ async fn job_page(
 
 /// Which pose the epipolar lines of a pair come from: the motion prior when the pair carries one
 /// (the point of drawing them: does the prior agree with the matches?), else the estimate.
-fn epipolar_source(pair: &PairPoseView) -> Option<(&'static str, &crate::api::views::PoseView)> {
-    match (&pair.prior, &pair.pose) {
+fn epipolar_source<P>(prior: Option<P>, pose: Option<P>) -> Option<(&'static str, P)> {
+    match (prior, pose) {
         (Some(prior), _) => Some(("prior", prior)),
         (None, Some(pose)) => Some(("estimate", pose)),
         (None, None) => None,
@@ -348,7 +348,7 @@ async fn pair_page(
         return Err(ApiError::not_found("pair", format!("{k} of job {}", job.id)).into());
     };
     let metrics = metrics_view(&job)?;
-    let source = epipolar_source(&pair).map(|(s, _)| s);
+    let source = epipolar_source(pair.prior.as_ref(), pair.pose.as_ref()).map(|(s, _)| s);
     let row = pair_row(pair, metrics.as_ref());
     render(
         "pair.html",
@@ -474,12 +474,9 @@ pub async fn get_pair_matches_png(
     let (row, matches) = pair_matches(&state, &caller, &job, k).await?;
     let record: crate::domain::spec::PairRecord =
         crate::api::jobs::decode("pair result", &row.result)?;
-    let pair = PairPoseView::new(&row, &record);
-    let source = if epipolar {
-        epipolar_source(&pair).map(|(s, p)| (s, p.rotation_wxyz, p.translation))
-    } else {
-        None
-    };
+    let source = epipolar
+        .then(|| epipolar_source(record.prior, record.pose))
+        .flatten();
     let clip = state
         .store
         .get_clip(&caller.scope, job.clip_id)
@@ -487,13 +484,7 @@ pub async fn get_pair_matches_png(
         .ok_or_else(|| ApiError::not_found("clip", job.clip_id))?;
     let (blobs, limits, job_id) = (state.blobs.clone(), state.decode_limits.clone(), job.id);
     let frames = [row.frame_i, row.frame_j];
-    let pose = source.map(|(_, rotation_wxyz, translation)| {
-        crate::domain::spec::PoseRecord {
-            rotation_wxyz,
-            translation,
-        }
-        .to_pose()
-    });
+    let pose = source.map(|(_, record)| record.to_pose());
     let png = on_drawing_thread(move || {
         let [a, b] = picture::frame_pair(&blobs, job_id, &clip, frames, &limits)?;
         let fundamental = match pose {
@@ -520,7 +511,7 @@ pub async fn get_pair_matches_png(
         }
         e => ApiError::internal(e),
     })?;
-    let source_name = source.map_or("none", |(s, ..)| s);
+    let source_name = source.map_or("none", |(s, _)| s);
     Ok((
         [
             (header::CONTENT_TYPE, HeaderValue::from_static("image/png")),
@@ -604,31 +595,8 @@ mod tests {
 
     #[test]
     fn epipolar_lines_come_from_the_prior_when_the_pair_has_one() {
-        let record = |w: f64| crate::domain::spec::PoseRecord {
-            rotation_wxyz: [w, (1.0 - w * w).sqrt(), 0.0, 0.0],
-            translation: [0.0, 0.0, 1.0],
-        };
-        let view = |pose, prior| PairPoseView {
-            index: 0,
-            frames: [0, 1],
-            status: "ok".into(),
-            pose,
-            prior,
-            confidence: 1.0,
-            num_inliers: 1,
-            num_matches: 1,
-            failure: None,
-        };
-        let pose = || Some(crate::api::views::PoseView::new(&record(1.0)));
-        let prior = || Some(crate::api::views::PoseView::new(&record(0.9)));
-        let both = view(pose(), prior());
-        let (source, chosen) = epipolar_source(&both).expect("a source");
-        assert_eq!(source, "prior");
-        assert_eq!(chosen.rotation_wxyz[0], 0.9);
-        assert_eq!(
-            epipolar_source(&view(pose(), None)).map(|s| s.0),
-            Some("estimate")
-        );
-        assert!(epipolar_source(&view(None, None)).is_none());
+        assert_eq!(epipolar_source(Some(1), Some(2)), Some(("prior", 1)));
+        assert_eq!(epipolar_source(None, Some(2)), Some(("estimate", 2)));
+        assert_eq!(epipolar_source::<u8>(None, None), None);
     }
 }
