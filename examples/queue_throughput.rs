@@ -77,6 +77,7 @@ async fn run(url: &str, workers: usize) -> anyhow::Result<Duration> {
         blob_path: format!("clips/{id}"),
         frame_count: None,
         idempotency_key: None,
+        request_sha256: None,
     };
     let job = store.create_clip_job(&clip, json!({}), 3).await?.job.id;
     let queue = Queue::new(store.clone(), "planner", QueueConfig::default());

@@ -71,7 +71,7 @@ pub struct JobListQuery {
 
 /// Lists jobs, newest first.
 #[utoipa::path(get, path = "/jobs", tag = "jobs", params(JobListQuery),
-    responses((status = 200, body = JobPage), (status = 400, body = ErrorBody)))]
+    responses((status = 401, body = ErrorBody, description = "no API key, or an unknown or revoked one"), (status = 200, body = JobPage), (status = 400, body = ErrorBody)))]
 pub async fn list_jobs(
     State(state): State<AppState>,
     caller: Caller,
@@ -110,7 +110,7 @@ pub async fn list_jobs(
 
 /// Status, stage, progress, timings and error of a job.
 #[utoipa::path(get, path = "/jobs/{id}", tag = "jobs", params(("id" = Uuid, Path, description = "job id")),
-    responses((status = 200, body = JobView), (status = 404, body = ErrorBody)))]
+    responses((status = 401, body = ErrorBody, description = "no API key, or an unknown or revoked one"), (status = 200, body = JobView), (status = 404, body = ErrorBody)))]
 pub async fn get_job(
     State(state): State<AppState>,
     caller: Caller,
@@ -122,7 +122,7 @@ pub async fn get_job(
 
 /// Poses of every estimated pair, and the chained per-frame trajectory once finalized.
 #[utoipa::path(get, path = "/jobs/{id}/poses", tag = "results", params(("id" = Uuid, Path, description = "job id")),
-    responses((status = 200, body = PosesView), (status = 404, body = ErrorBody)))]
+    responses((status = 401, body = ErrorBody, description = "no API key, or an unknown or revoked one"), (status = 200, body = PosesView), (status = 404, body = ErrorBody)))]
 pub async fn get_job_poses(
     State(state): State<AppState>,
     caller: Caller,
@@ -160,7 +160,7 @@ pub struct MatchesQuery {
 /// Keypoints, matches and inlier flags of one pair.
 #[utoipa::path(get, path = "/jobs/{id}/matches", tag = "results",
     params(("id" = Uuid, Path, description = "job id"), MatchesQuery),
-    responses((status = 200, body = MatchesView), (status = 404, body = ErrorBody)))]
+    responses((status = 401, body = ErrorBody, description = "no API key, or an unknown or revoked one"), (status = 200, body = MatchesView), (status = 404, body = ErrorBody)))]
 pub async fn get_job_matches(
     State(state): State<AppState>,
     caller: Caller,
@@ -182,7 +182,7 @@ pub async fn get_job_matches(
 
 /// AUC@5/10/20 and per-pair errors against the uploaded ground truth.
 #[utoipa::path(get, path = "/jobs/{id}/metrics", tag = "results", params(("id" = Uuid, Path, description = "job id")),
-    responses((status = 200, body = MetricsView), (status = 404, body = ErrorBody,
+    responses((status = 401, body = ErrorBody, description = "no API key, or an unknown or revoked one"), (status = 200, body = MetricsView), (status = 404, body = ErrorBody,
         description = "unknown job, or the clip came without ground truth"),
         (status = 409, body = ErrorBody, description = "the job has not finished")))]
 pub async fn get_job_metrics(
@@ -212,7 +212,7 @@ pub async fn get_job_metrics(
 
 /// Server-sent events: a `progress` event (a job object) whenever the job changes, then `end`.
 #[utoipa::path(get, path = "/jobs/{id}/events", tag = "jobs", params(("id" = Uuid, Path, description = "job id")),
-    responses((status = 200, content_type = "text/event-stream", body = String,
+    responses((status = 401, body = ErrorBody, description = "no API key, or an unknown or revoked one"), (status = 200, content_type = "text/event-stream", body = String,
         description = "`event: progress` with a job object per change; `event: end` when final"),
         (status = 404, body = ErrorBody)))]
 pub async fn get_job_events(
@@ -266,7 +266,7 @@ pub async fn get_job_events(
 
 /// Cancels a queued or running job; its open tasks stop counting.
 #[utoipa::path(post, path = "/jobs/{id}/cancel", tag = "jobs", params(("id" = Uuid, Path, description = "job id")),
-    responses((status = 200, body = JobView), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
+    responses((status = 401, body = ErrorBody, description = "no API key, or an unknown or revoked one"), (status = 200, body = JobView), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
 pub async fn cancel_job(
     State(state): State<AppState>,
     caller: Caller,
@@ -278,7 +278,7 @@ pub async fn cancel_job(
 
 /// Requeues a failed or canceled job; finished pairs are kept.
 #[utoipa::path(post, path = "/jobs/{id}/retry", tag = "jobs", params(("id" = Uuid, Path, description = "job id")),
-    responses((status = 202, body = JobView), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
+    responses((status = 401, body = ErrorBody, description = "no API key, or an unknown or revoked one"), (status = 202, body = JobView), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
 pub async fn retry_job(
     State(state): State<AppState>,
     caller: Caller,
@@ -293,7 +293,7 @@ pub async fn retry_job(
 
 /// An uploaded clip and its jobs.
 #[utoipa::path(get, path = "/clips/{id}", tag = "clips", params(("id" = Uuid, Path, description = "clip id")),
-    responses((status = 200, body = ClipView), (status = 404, body = ErrorBody)))]
+    responses((status = 401, body = ErrorBody, description = "no API key, or an unknown or revoked one"), (status = 200, body = ClipView), (status = 404, body = ErrorBody)))]
 pub async fn get_clip(
     State(state): State<AppState>,
     caller: Caller,

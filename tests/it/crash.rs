@@ -6,7 +6,7 @@
 //! once, and no blob may be orphaned (temp files, clip directories without a clip row, decode
 //! scratch). On SQLite always and on Postgres when `DASHPOSE_TEST_POSTGRES_URL` is set.
 //!
-//! Kept small for CI: 6 clips of 10 noise frames at 64x48 (SIFT + RANSAC on them is milliseconds),
+//! Kept small for CI: 16 clips of 10 noise frames at 64x48 (SIFT + RANSAC on them is milliseconds),
 //! leases of 3 s so a dead worker's task comes back quickly.
 
 use std::collections::BTreeSet;
@@ -27,7 +27,7 @@ use dashpose::store::{JobFilter, NewClip, Store, StoreOptions};
 
 use crate::support::{api_token, bearer, listen_addr, postgres_schema_url};
 
-const CLIPS: usize = 6;
+const CLIPS: usize = 16;
 const FRAMES: u32 = 10;
 /// Pair gaps 1..=3 over 10 frames: 9 + 8 + 7 pairs, two pair tasks of at most 16.
 const PAIRS_PER_CLIP: usize = 24;
@@ -48,28 +48,30 @@ const MIN_POINTS_REACHED: usize = 20;
 const CRASH_POINTS: &[&str] = &[
     "prepare:claimed:1",
     "prepare:frame:1",
-    "blob:temp_written:2",
-    "prepare:frame:7",
+    "prepare:frame:2",
+    "prepare:frame:5",
+    "prepare:frame:9",
+    "blob:temp_written:1",
+    "blob:temp_written:3",
     "prepare:computed:1",
     "prepare:committed:1",
     "prepare:claimed:2",
     "pairs:claimed:1",
     "pairs:pair:1",
-    "pairs:pair:9",
-    "blob:temp_written:12",
+    "pairs:pair:2",
+    "pairs:pair:8",
+    "pairs:pair:15",
     "pairs:computed:1",
     "pairs:committed:1",
-    "pairs:pair:17",
     "pairs:claimed:2",
+    "pairs:committed:2",
     "finalize:claimed:1",
     "finalize:computed:1",
     "finalize:committed:1",
-    "pairs:committed:2",
-    "prepare:frame:25",
-    "finalize:computed:2",
-    "pairs:pair:30",
     "finalize:claimed:2",
+    "finalize:computed:2",
     "finalize:committed:2",
+    "pairs:pair:3",
 ];
 
 fn metadata() -> Vec<u8> {
@@ -304,15 +306,22 @@ async fn workers_killed_at_every_stage_still_finish_every_job_once(postgres: boo
     for seed in 0..CLIPS as u64 {
         jobs.push(create_clip(&world, seed).await);
     }
-    let mut reached = Vec::new();
+    let (mut reached, mut missed) = (Vec::new(), Vec::new());
     for point in CRASH_POINTS {
         if run_to_crash(&world, point).await {
             reached.push(*point);
+        } else {
+            missed.push(*point);
         }
     }
     assert!(
         reached.len() >= MIN_POINTS_REACHED,
-        "only {} of {} crash points were reached: {reached:?}",
+        "only {} of {} crash points were reached; missed {missed:?}",
+        reached.len(),
+        CRASH_POINTS.len()
+    );
+    eprintln!(
+        "crash points reached: {} of {}",
         reached.len(),
         CRASH_POINTS.len()
     );
