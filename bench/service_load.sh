@@ -1,11 +1,16 @@
 #!/usr/bin/env bash
 # Service benchmark (not a test): starts `dashpose serve` (release build) on a loopback port with a
-# fresh SQLite data directory, uploads one frame archive, waits for its job, then loads
-# `GET /jobs/{id}/poses` with wrk from this second process. Bounded: WRK_SECONDS (default 10) at
-# WRK_CONNECTIONS (default 16) on WRK_THREADS (default 2), loopback only.
+# fresh SQLite data directory and a back-office API key, uploads one frame archive and waits for its
+# job (upload → done), queues BACKLOG (default 8) more uploads of it so the workers are busy, then
+# from this second process loads, with wrk and the key:
+#   1. `GET /jobs/{id}/poses` of the finished job while the workers run the backlog;
+#   2. `POST /clips` (the same archive, a new job each time) while the workers run.
+# Bounded: WRK_SECONDS (default 10) per phase, WRK_CONNECTIONS (default 16) for reads and
+# WRK_POST_CONNECTIONS (default 4) for uploads, on WRK_THREADS (default 2), loopback only.
+# The server runs with --max-uploads-per-key 64 so the per-key cap (429) does not shape phase 2.
 #   bench/service_load.sh path/to/frames.zip '{"intrinsics":{"hfov_deg":90}}'
-# Prints upload → done seconds, the job's stage timings, and wrk's requests/s and latency
-# percentiles (p99 included). Needs wrk (apt-get install wrk) and curl.
+# Prints upload → done seconds, the job's stage timings, and wrk's requests/s, latency percentiles
+# (p50, p99) and non-2xx counts per phase. Needs wrk (apt-get install wrk), curl and python3.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 clip=${1:?usage: bench/service_load.sh FRAMES.zip|VIDEO METADATA_JSON}
@@ -14,20 +19,52 @@ part=frames
 case "$clip" in *.mp4|*.mov|*.mkv|*.avi) part=video ;; esac
 command -v wrk >/dev/null || { echo "wrk is missing: apt-get install wrk" >&2; exit 2; }
 cargo build --release --quiet --bin dashpose
+bin=${CARGO_TARGET_DIR:-target}/release/dashpose
 data=$(mktemp -d /tmp/dashpose-bench.XXXXXX)
 port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')
-target/release/dashpose serve --listen "127.0.0.1:$port" --data-dir "$data" --workers "${WORKERS:-1}" 2>"$data/serve.log" &
+token=$("$bin" keys create --back-office --data-dir "$data" 2>/dev/null)
+auth="Authorization: Bearer $token"
+"$bin" serve --listen "127.0.0.1:$port" --data-dir "$data" --workers "${WORKERS:-1}" \
+  --max-uploads-per-key 64 2>"$data/serve.log" &
 server=$!
 trap 'kill -TERM $server 2>/dev/null; wait $server 2>/dev/null; rm -rf "$data"' EXIT
 for _ in $(seq 100); do curl -fsS "127.0.0.1:$port/healthz" >/dev/null 2>&1 && break; sleep 0.1; done
+upload() { curl -fsS -H "$auth" -F "$part=@$clip" -F "metadata=$meta" "127.0.0.1:$port/clips"; }
+field() { python3 -c "import json,sys; print(json.load(sys.stdin)[\"$1\"])"; }
 start=$(date +%s.%N)
-job=$(curl -fsS -F "$part=@$clip" -F "metadata=$meta" "127.0.0.1:$port/clips" | python3 -c 'import json,sys; print(json.load(sys.stdin)["job_id"])')
+job=$(upload | field job_id)
 while :; do
-  status=$(curl -fsS "127.0.0.1:$port/jobs/$job" | python3 -c 'import json,sys; print(json.load(sys.stdin)["status"])')
+  status=$(curl -fsS -H "$auth" "127.0.0.1:$port/jobs/$job" | field status)
   case "$status" in succeeded|failed|canceled) break ;; esac
   sleep 0.2
 done
 end=$(date +%s.%N)
 echo "job $job: $status, upload → done $(python3 -c "print(f'{$end-$start:.2f}')") s"
-curl -fsS "127.0.0.1:$port/jobs/$job" | python3 -c 'import json,sys; j=json.load(sys.stdin); print("progress", j["progress"], "timings ms", j["timings"], "error", j["error"])'
-wrk -t"${WRK_THREADS:-2}" -c"${WRK_CONNECTIONS:-16}" -d"${WRK_SECONDS:-10}s" --latency "http://127.0.0.1:$port/jobs/$job/poses"
+curl -fsS -H "$auth" "127.0.0.1:$port/jobs/$job" | python3 -c 'import json,sys; j=json.load(sys.stdin); print("progress", j["progress"], "timings ms", j["timings"], "error", j["error"])'
+for _ in $(seq "${BACKLOG:-8}"); do upload >/dev/null; done
+echo "== phase 1: GET /jobs/{id}/poses while the workers run a backlog of ${BACKLOG:-8} jobs"
+wrk -t"${WRK_THREADS:-2}" -c"${WRK_CONNECTIONS:-16}" -d"${WRK_SECONDS:-10}s" --latency \
+  -H "$auth" "http://127.0.0.1:$port/jobs/$job/poses"
+# The multipart body of phase 2, built once; wrk sends it as is.
+boundary=dashpose-bench-boundary
+python3 - "$clip" "$meta" "$part" "$boundary" >"$data/body.bin" <<'PY'
+import sys
+clip, meta, part, b = sys.argv[1:5]
+out = sys.stdout.buffer
+for name, data in ((part, open(clip, "rb").read()), ("metadata", meta.encode())):
+    out.write(f'--{b}\r\nContent-Disposition: form-data; name="{name}"; filename="{name}"\r\n'
+              f'Content-Type: application/octet-stream\r\n\r\n'.encode())
+    out.write(data + b"\r\n")
+out.write(f"--{b}--\r\n".encode())
+PY
+cat >"$data/post.lua" <<LUA
+local f = io.open("$data/body.bin", "rb")
+wrk.method = "POST"
+wrk.body = f:read("*a")
+f:close()
+wrk.headers["Content-Type"] = "multipart/form-data; boundary=$boundary"
+wrk.headers["Authorization"] = "Bearer $token"
+LUA
+echo "== phase 2: POST /clips ($(stat -c %s "$data/body.bin") bytes each) while the workers run"
+wrk -t"${WRK_THREADS:-2}" -c"${WRK_POST_CONNECTIONS:-4}" -d"${WRK_SECONDS:-10}s" --latency \
+  -s "$data/post.lua" "http://127.0.0.1:$port/clips"

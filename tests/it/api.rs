@@ -1292,30 +1292,7 @@ fn serve_binary_exits_cleanly_on_sigterm() {
         .stderr(std::process::Stdio::piped())
         .spawn()
         .expect("spawn dashpose serve");
-    let stderr = child.stderr.take().expect("stderr");
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        use std::io::BufRead;
-        for line in std::io::BufReader::new(stderr)
-            .lines()
-            .map_while(Result::ok)
-        {
-            let _ = tx.send(line);
-        }
-    });
-    let addr: SocketAddr = loop {
-        let line = rx
-            .recv_timeout(Duration::from_secs(60))
-            .expect("serve printed no listen line");
-        if let Some(rest) = line.split("listening on http://").nth(1) {
-            break rest
-                .split_whitespace()
-                .next()
-                .expect("addr")
-                .parse()
-                .expect("socket addr");
-        }
-    };
+    let addr = crate::support::listen_addr(&mut child);
     let (status, health) = http_json(addr, "GET", "/healthz", "");
     assert_eq!((status, health["status"].as_str()), (200, Some("ok")));
     let killed = Command::new("kill")
@@ -1851,4 +1828,62 @@ async fn a_stalled_upload_times_out_with_408_and_leaves_no_file(backend: Backend
         .unwrap_or(0);
     assert_eq!(temps, 0, "the half-received temp file was deleted");
     svc.stop().await;
+}
+
+/// `dashpose keys`: a token printed once on stdout, found by its digest; `--if-none` creates
+/// nothing when an active key of the scope exists (how `scripts/run.sh` bootstraps); `revoke`.
+#[test]
+fn keys_command_creates_lists_revokes_and_bootstraps_once() {
+    let dir = tempfile::tempdir().expect("dir");
+    let keys = |args: &[&str]| {
+        let out = Command::new(env!("CARGO_BIN_EXE_dashpose"))
+            .arg("keys")
+            .args(args)
+            .arg("--data-dir")
+            .arg(dir.path())
+            .env("NO_COLOR", "1")
+            .output()
+            .expect("run dashpose keys");
+        assert!(
+            out.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8(out.stdout).expect("utf8")
+    };
+    let first = keys(&["create", "--back-office", "--if-none"]);
+    assert!(
+        first.trim().starts_with("dpk_") && first.lines().count() == 1,
+        "{first}"
+    );
+    assert_eq!(
+        keys(&["create", "--back-office", "--if-none"]),
+        "",
+        "bootstrap runs once"
+    );
+    let fleet = keys(&["create", "--fleet", "depot-7", "--label", "depot"]);
+    assert_ne!(fleet, first);
+    let list = keys(&["list"]);
+    assert!(
+        list.contains("fleet depot-7\tdepot") && list.contains("back office"),
+        "{list}"
+    );
+    assert!(!list.contains(first.trim()), "tokens are never listed");
+    let id = list
+        .lines()
+        .find(|l| l.contains("depot-7"))
+        .and_then(|l| l.split('\t').next())
+        .expect("id")
+        .to_string();
+    keys(&["revoke", &id]);
+    let revoked = keys(&["list"]);
+    let line = revoked.lines().find(|l| l.starts_with(&id)).expect("line");
+    assert!(!line.ends_with("\t-"), "revocation time listed: {line}");
+    let bad = Command::new(env!("CARGO_BIN_EXE_dashpose"))
+        .args(["keys", "create", "--fleet", "no spaces", "--data-dir"])
+        .arg(dir.path())
+        .output()
+        .expect("run");
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--fleet `no spaces`"));
 }

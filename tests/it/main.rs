@@ -4,6 +4,7 @@ mod api;
 mod cli;
 mod crash;
 mod eval;
+mod fuzz;
 mod learned;
 mod store;
 mod support;
