@@ -1,6 +1,8 @@
 # Postgres + the API (no in-process workers) + two worker processes sharing one blob volume.
 # Not run in this project's CI (no container runtime there).
 #   docker compose -f docker/compose.yaml up --build
+# Every API route but health/docs needs a key; create the first (token printed once) with
+#   docker compose -f docker/compose.yaml run --rm migrate keys create --back-office
 services:
   postgres:
     image: postgres:15
