@@ -5,6 +5,7 @@ mod cli;
 mod crash;
 mod dashboard;
 mod eval;
+mod fuzz;
 mod learned;
 mod regressor;
 mod store;
