@@ -1,5 +1,9 @@
 //! Back-office dashboard: server-rendered pages for map-update staff, served by the API's own
-//! router (so the same middleware and, once it exists, the same auth apply). Pages: the jobs list
+//! router, so the same middleware and the same auth apply: every page and picture takes the API's
+//! [`Caller`] and reads through the API's scoped loaders, so a back-office key sees every fleet and
+//! a fleet key only its own (another fleet's job is a 404, exactly as in the JSON API). Browsers
+//! authenticate with the API's `dashpose_key` cookie, set by the login form (`/dashboard/login`);
+//! the API accepts that cookie on `GET`s only, so the cookie alone can never change anything. Pages: the jobs list
 //! (`/dashboard`), a job (`/dashboard/jobs/{id}`: trajectory, per-pair table, AUC curve and error
 //! histogram when ground truth exists, stage timings) and a pair (`/dashboard/jobs/{id}/pairs/{k}`:
 //! the match picture, also served as the API route `GET /jobs/{id}/pairs/{k}/matches.png`).
@@ -20,14 +24,16 @@ mod plots;
 use std::sync::LazyLock;
 
 use axum::extract::{Path, Query, State};
-use axum::http::{header, HeaderValue};
+use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::{Html, IntoResponse, Response};
-use axum::routing::get;
+use axum::routing::{get, post};
+use axum::Form;
 use axum::Router;
 use minijinja::{context, Environment};
 use serde::{Deserialize, Serialize};
 use utoipa::IntoParams;
 
+use crate::api::auth::{Caller, API_KEY_COOKIE};
 use crate::api::error::{ApiError, ErrorBody, ErrorCode};
 use crate::api::jobs::{
     job_view, list_job_rows, load_job, metrics_view, pair_matches, poses_view, JobListQuery,
@@ -48,6 +54,8 @@ pub fn routes() -> Router<AppState> {
         .route("/dashboard/jobs/{id}", get(job_page))
         .route("/dashboard/jobs/{id}/pairs/{k}", get(pair_page))
         .route("/dashboard/assets/{name}", get(asset))
+        .route("/dashboard/login", get(login_page).post(log_in))
+        .route("/dashboard/logout", post(log_out))
         .route(
             "/jobs/{id}/pairs/{k}/matches.png",
             get(get_pair_matches_png),
@@ -64,6 +72,7 @@ static TEMPLATES: LazyLock<Environment<'static>> = LazyLock::new(|| {
         ("job.html", include_str!("templates/job.html")),
         ("pair.html", include_str!("templates/pair.html")),
         ("error.html", include_str!("templates/error.html")),
+        ("login.html", include_str!("templates/login.html")),
     ] {
         if let Err(e) = env.add_template(name, source) {
             // Templates are compiled into the binary and covered by the tests: a syntax error is
@@ -89,6 +98,14 @@ impl From<ApiError> for PageError {
 impl IntoResponse for PageError {
     fn into_response(self) -> Response {
         let status = self.0.code.status();
+        if self.0.code == ErrorCode::Unauthorized {
+            // The page asks for a key instead; after login the script sends the browser back.
+            let body = TEMPLATES
+                .get_template("login.html")
+                .and_then(|t| t.render(context! { message => self.0.message }))
+                .unwrap_or_else(|_| format!("{status}"));
+            return (status, Html(body)).into_response();
+        }
         let body = TEMPLATES
             .get_template("error.html")
             .and_then(|t| {
@@ -141,9 +158,13 @@ struct JobRow {
     is_final: bool,
 }
 
-async fn job_row(state: &AppState, job: &Job) -> Result<(JobRow, Option<Clip>), ApiError> {
-    let clip = state.store.get_clip(job.clip_id).await?;
-    let view = job_view(state, job).await?;
+async fn job_row(
+    state: &AppState,
+    caller: &Caller,
+    job: &Job,
+) -> Result<(JobRow, Option<Clip>), ApiError> {
+    let clip = state.store.get_clip(&caller.scope, job.clip_id).await?;
+    let view = job_view(state, caller, job).await?;
     let percent = if view.progress.total > 0 {
         100.0 * view.progress.done as f64 / view.progress.total as f64
     } else {
@@ -176,8 +197,10 @@ fn non_empty(v: Option<String>) -> Option<String> {
 /// `GET /dashboard`: jobs, newest first, filtered like `GET /jobs`.
 async fn jobs_page(
     State(state): State<AppState>,
+    caller: Result<Caller, ApiError>,
     Query(filter): Query<ListFilter>,
 ) -> Result<Html<String>, PageError> {
+    let caller = caller?;
     let status = non_empty(filter.status);
     let vehicle_id = non_empty(filter.vehicle_id);
     let query = JobListQuery {
@@ -186,10 +209,10 @@ async fn jobs_page(
         cursor: non_empty(filter.cursor),
         limit: None,
     };
-    let (jobs, next_cursor) = list_job_rows(&state, query).await?;
+    let (jobs, next_cursor) = list_job_rows(&state, &caller, query).await?;
     let mut rows = Vec::with_capacity(jobs.len());
     for job in &jobs {
-        rows.push(job_row(&state, job).await?.0);
+        rows.push(job_row(&state, &caller, job).await?.0);
     }
     render(
         "jobs.html",
@@ -199,6 +222,7 @@ async fn jobs_page(
             status,
             vehicle_id,
             statuses => crate::domain::JobStatus::ALL.iter().map(|s| s.as_str()).collect::<Vec<_>>(),
+            who => caller.scope.to_string(),
         },
     )
 }
@@ -242,11 +266,13 @@ struct TimingRow {
 /// `GET /dashboard/jobs/{id}`.
 async fn job_page(
     State(state): State<AppState>,
+    caller: Result<Caller, ApiError>,
     Path(id): Path<String>,
 ) -> Result<Html<String>, PageError> {
-    let job = load_job(&state, &id).await?;
-    let (row, clip) = job_row(&state, &job).await?;
-    let poses = poses_view(&state, &job).await?;
+    let caller = caller?;
+    let job = load_job(&state, &caller, &id).await?;
+    let (row, clip) = job_row(&state, &caller, &job).await?;
+    let poses = poses_view(&state, &caller, &job).await?;
     let metrics = metrics_view(&job)?;
     let trajectory_svg = plots::trajectory_svg(&poses.trajectory, &poses.pairs);
     let (recall_svg, histogram_svg) = match &metrics {
@@ -293,6 +319,7 @@ async fn job_page(
             histogram_svg,
             timings,
             max_error_deg => plots::MAX_ERROR_DEG,
+            who => caller.scope.to_string(),
         },
     )
 }
@@ -310,10 +337,12 @@ fn epipolar_source<P>(prior: Option<P>, pose: Option<P>) -> Option<(&'static str
 /// `GET /dashboard/jobs/{id}/pairs/{k}`.
 async fn pair_page(
     State(state): State<AppState>,
+    caller: Result<Caller, ApiError>,
     Path((id, k)): Path<(String, u32)>,
 ) -> Result<Html<String>, PageError> {
-    let job = load_job(&state, &id).await?;
-    let poses = poses_view(&state, &job).await?;
+    let caller = caller?;
+    let job = load_job(&state, &caller, &id).await?;
+    let poses = poses_view(&state, &caller, &job).await?;
     let count = poses.pairs.len();
     let Some(pair) = poses.pairs.into_iter().find(|p| p.index == k) else {
         return Err(ApiError::not_found("pair", format!("{k} of job {}", job.id)).into());
@@ -329,6 +358,7 @@ async fn pair_page(
             epipolar_source => source,
             previous => k.checked_sub(1),
             next => (((k as usize) + 1) < count).then_some(k + 1),
+            who => caller.scope.to_string(),
         },
     )
 }
@@ -343,6 +373,66 @@ async fn asset(Path(name): Path<String>) -> Response {
         }
     };
     ([(header::CONTENT_TYPE, kind)], body).into_response()
+}
+
+/// Where a login may send the browser: a dashboard path of this site, nothing else (no open
+/// redirect to another host through `//host` or a scheme).
+fn safe_next(next: Option<&str>) -> &str {
+    match next {
+        Some(n) if n.starts_with("/dashboard") && !n.contains("//") && !n.contains('\\') => n,
+        _ => "/dashboard",
+    }
+}
+
+/// `GET /dashboard/login`.
+async fn login_page() -> Result<Html<String>, PageError> {
+    render("login.html", context! {})
+}
+
+/// The login form.
+#[derive(Debug, Deserialize)]
+pub struct LoginForm {
+    pub key: String,
+    pub next: Option<String>,
+}
+
+/// `POST /dashboard/login`: checks the key like the API does and, when it is active, stores it
+/// in the API's cookie (HttpOnly: page scripts never see it; SameSite=Strict: other sites'
+/// requests never carry it) and sends the browser on.
+async fn log_in(State(state): State<AppState>, Form(form): Form<LoginForm>) -> Response {
+    let token = form.key.trim();
+    let known = match state.store.api_key_for_token(token).await {
+        Ok(Some(key)) if key.is_active() => Ok(()),
+        Ok(Some(key)) => Err(format!("API key {} has been revoked", key.id)),
+        Ok(None) => Err("unknown API key".to_string()),
+        Err(e) => return PageError(ApiError::from(e)).into_response(),
+    };
+    if let Err(message) = known {
+        return PageError(ApiError::new(ErrorCode::Unauthorized, message)).into_response();
+    }
+    // Tokens are `dpk_` + hex: nothing in them needs quoting inside a cookie value.
+    if !token.chars().all(|c| c.is_ascii_alphanumeric() || c == '_') {
+        return PageError(ApiError::invalid("key", "not an API key")).into_response();
+    }
+    let cookie = format!("{API_KEY_COOKIE}={token}; Path=/; HttpOnly; SameSite=Strict");
+    see_other(safe_next(form.next.as_deref()), Some(cookie))
+}
+
+/// `POST /dashboard/logout`: forgets the cookie.
+async fn log_out() -> Response {
+    let cookie = format!("{API_KEY_COOKIE}=; Path=/; HttpOnly; SameSite=Strict; Max-Age=0");
+    see_other("/dashboard/login", Some(cookie))
+}
+
+fn see_other(location: &str, cookie: Option<String>) -> Response {
+    let mut response = StatusCode::SEE_OTHER.into_response();
+    if let Ok(v) = HeaderValue::from_str(location) {
+        response.headers_mut().insert(header::LOCATION, v);
+    }
+    if let Some(v) = cookie.and_then(|c| HeaderValue::from_str(&c).ok()) {
+        response.headers_mut().insert(header::SET_COOKIE, v);
+    }
+    response
 }
 
 /// Options of the match picture.
@@ -371,15 +461,17 @@ fn parse_flag(field: &str, v: Option<&str>) -> Result<bool, ApiError> {
         ("k" = u32, Path, description = "pair index (`index` in `/poses`)"), MatchPictureQuery),
     responses((status = 200, content_type = "image/png",
             description = "frame i left, frame j right; header `x-epipolar-source`: `prior`, `estimate` or `none`"),
-        (status = 400, body = ErrorBody), (status = 404, body = ErrorBody)))]
+        (status = 400, body = ErrorBody), (status = 401, body = ErrorBody),
+        (status = 404, body = ErrorBody, description = "unknown job or pair, or another fleet's")))]
 pub async fn get_pair_matches_png(
     State(state): State<AppState>,
+    caller: Caller,
     Path((id, k)): Path<(String, u32)>,
     Query(q): Query<MatchPictureQuery>,
 ) -> Result<Response, ApiError> {
     let epipolar = parse_flag("epipolar", q.epipolar.as_deref())?;
-    let job = load_job(&state, &id).await?;
-    let (row, matches) = pair_matches(&state, &job, k).await?;
+    let job = load_job(&state, &caller, &id).await?;
+    let (row, matches) = pair_matches(&state, &caller, &job, k).await?;
     let record: crate::domain::spec::PairRecord =
         crate::api::jobs::decode("pair result", &row.result)?;
     let source = epipolar
@@ -387,7 +479,7 @@ pub async fn get_pair_matches_png(
         .flatten();
     let clip = state
         .store
-        .get_clip(job.clip_id)
+        .get_clip(&caller.scope, job.clip_id)
         .await?
         .ok_or_else(|| ApiError::not_found("clip", job.clip_id))?;
     let (blobs, limits, job_id) = (state.blobs.clone(), state.decode_limits.clone(), job.id);
@@ -487,6 +579,18 @@ mod tests {
         assert!(parse_flag("epipolar", Some("1")).unwrap());
         assert!(!parse_flag("epipolar", None).unwrap());
         assert!(parse_flag("epipolar", Some("maybe")).is_err());
+        assert_eq!(
+            safe_next(Some("/dashboard/jobs/x?y=1")),
+            "/dashboard/jobs/x?y=1"
+        );
+        for bad in [
+            "//evil.example/dashboard",
+            "https://evil.example",
+            "/dashboard//x",
+            "/jobs",
+        ] {
+            assert_eq!(safe_next(Some(bad)), "/dashboard", "{bad}");
+        }
     }
 
     #[test]

@@ -2,8 +2,10 @@
 
 mod api;
 mod cli;
+mod crash;
 mod dashboard;
 mod eval;
+mod fuzz;
 mod learned;
 mod regressor;
 mod store;
