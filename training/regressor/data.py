@@ -4,15 +4,18 @@
 
 Pipeline (every step seeded, so a rerun gives the same files):
   1. `dashpose synth` renders one sequence per SEGMENTS row, driven along a real shared trajectory
-     (KITTI 00, 02-05 and the comma2k19 track for training; KITTI 07-10 for validation, never 06,
+     (KITTI 00, 02-05 and poses 0-239 of the comma2k19 track for training; KITTI 07-10 and comma
+     poses 700-859 for validation; never 06,
      whose real frames are the final check), with the row's camera preset, size and mount offsets.
   2. Every frame is resized to the regressor's input geometry (`input_size`: about 640x192 pixels,
      aspect kept, sides multiples of 8; intrinsics scaled per axis) and, a second time,
      degraded with the extractor's dashcam degradations (blur, noise, JPEG).
   3. The project's extractor (`models/extractor.onnx`) gives each frame its dense 1/8 descriptor map.
   4. For pairs (i, i+g), GAPS_PER_FRAME gaps g drawn per frame from 5..13 as the paper, in both
-     directions and for both the clean and the degraded frames: the correlation map S_c = [u, v, u', v', r] (`correlation.py`) and the GT
-     relative pose T_b_a (unit quaternion wxyz with w >= 0, unit translation).
+     directions (stored forward in time first, then reversed; train.py uses the forward ones) and
+     for both the clean and the degraded frames: the correlation map S_c = [u, v, u', v', r]
+     (`correlation.py`) and the GT relative pose T_b_a (unit quaternion wxyz with w >= 0, unit
+     translation).
 
 Output: one `segment_NN.npz` per SEGMENTS row with `corr` (N, 5, H/8, W/8) float16 and
 `quat`/`trans`/`gap`/`degraded` per pair (written atomically, reused on rerun), and `segments.json`.

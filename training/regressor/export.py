@@ -37,6 +37,8 @@ def main():
 
     model = onnx.load(a.out)
     onnx.save(model, a.out)  # one self-contained file (no external data)
+    if os.path.exists(a.out + ".data"):
+        os.remove(a.out + ".data")
     import onnxruntime as ort
 
     sess = ort.InferenceSession(a.out, providers=["CPUExecutionProvider"])

@@ -4,7 +4,9 @@
       --width small --max-minutes 40            # add --resume to continue from last.pt
 
 L1 loss on the unit quaternion and the unit translation (the paper's), Adam with the learning rate
-decayed from 1e-4 to 1e-5 (cosine over --steps). Augmentation: mirroring a pair left-right is
+decayed to 1e-5 (cosine over --steps) from --lr (the paper's 1e-4 by default; the committed model
+started at 1e-3 because its CPU budget is ~1300 steps, see models/regressor.md). Pairs forward
+in time only (FORWARD_ONLY). Augmentation: mirroring a pair left-right is
 exact in normalised coordinates (u -> -u, columns reversed; R -> F R F, t -> F t with
 F = diag(-1, 1, 1)), so every turn is seen both ways. Validation every --val-every steps on the
 held-out trajectories (KITTI 07-10); `best.pt` keeps the lowest median pose error.
@@ -24,6 +26,11 @@ from .model import Regressor, conv_macs
 
 LR_START = 1e-4
 LR_END = 1e-5
+# Pairs forward in time only: every consumer asks for T_b_a with b later than a (the eval pair
+# files, the service's pair plans), and the prior is a prior over how a dashcam moves. With both
+# directions in the data the first run (400 steps) had not learned to tell expansion from
+# contraction and flipped the translation of half the pairs (median translation error 169°).
+FORWARD_ONLY = True
 
 
 def load_split(data_dir: str, split: str) -> list:
@@ -39,9 +46,12 @@ def load_split(data_dir: str, split: str) -> list:
         with np.load(path) as z:
             g = by_size.setdefault(z["corr"].shape[2:], {"corr": [], "quat": [], "trans": [],
                                                           "degraded": [], "segment": []})
+            # data.py stores each pair forward in time (i -> i+g) and then reversed; only the
+            # forward ones are used (see FORWARD_ONLY).
+            keep = np.arange(len(z["quat"])) % 2 == 0 if FORWARD_ONLY else slice(None)
             for k in ("corr", "quat", "trans", "degraded"):
-                g[k].append(z[k])
-            g["segment"].append(np.full(len(z["quat"]), idx))
+                g[k].append(z[k][keep])
+            g["segment"].append(np.full(len(z["quat"][keep]), idx))
     groups = []
     for size, g in by_size.items():
         groups.append({
@@ -92,6 +102,8 @@ def predict(net, groups, batch=256):
 
 def summarize(q, t, qg, tg, mask=None):
     idx = np.arange(len(q)) if mask is None else np.nonzero(mask)[0]
+    if len(idx) == 0:
+        return {"pairs": 0}
     errs = np.array([pose_error_deg(q[i], t[i], qg[i], tg[i]) for i in idx])
     a5, a10, a20 = pose_auc(errs[:, 0])
     return {"pairs": int(len(idx)), "auc5": a5, "auc10": a10, "auc20": a20,
@@ -112,6 +124,7 @@ def main():
     ap.add_argument("--steps", type=int, default=6000)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--val-every", type=int, default=250)
+    ap.add_argument("--val-stride", type=int, default=4, help="validate on every n-th pair (speed)")
     ap.add_argument("--max-minutes", type=float, default=40)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
@@ -124,6 +137,12 @@ def main():
     os.makedirs(a.run_dir, exist_ok=True)
     train = load_split(a.data, "train")
     val = load_split(a.data, "val")
+    # A seeded random 1/stride of the pairs (a plain stride would keep only clean pairs: the
+    # pairs are stored clean, clean, degraded, degraded).
+    keep = [np.sort(np.random.default_rng(7).permutation(len(g["quat"]))[: len(g["quat"]) // a.val_stride])
+            for g in val]
+    val = [{k: (v[torch.from_numpy(i)] if torch.is_tensor(v) else v[i]) if k != "size" else v
+            for k, v in g.items()} for g, i in zip(val, keep)]
     print("train", [(g["size"], len(g["quat"])) for g in train], "val",
           [(g["size"], len(g["quat"])) for g in val], flush=True)
     net = Regressor(a.width)
@@ -163,7 +182,7 @@ def main():
             print(json.dumps(rec), flush=True)
             ck = {"net": net.state_dict(), "opt": opt.state_dict(), "step": step, "best": best,
                   "width": a.width}
-            score = v["clean"]["median_err_deg"] + v["degraded"]["median_err_deg"]
+            score = sum(x.get("median_err_deg", 0.0) for x in v.values())
             if score < best:
                 best = ck["best"] = score
                 torch.save(ck, os.path.join(a.run_dir, "best.pt"))
