@@ -129,7 +129,7 @@ pub async fn get_job_poses(
     Path(id): Path<String>,
 ) -> Result<Json<PosesView>, ApiError> {
     let job = load_job(&state, &caller, &id).await?;
-    let rows = state.store.pair_results(&caller.scope, job.id).await?;
+    let rows = state.store.pair_poses(&caller.scope, job.id).await?;
     let mut pairs = Vec::with_capacity(rows.len());
     for row in &rows {
         let record: PairRecord = decode("pair result", &row.result)?;

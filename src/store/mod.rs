@@ -420,6 +420,12 @@ impl Store {
         dispatch!(self.pair_results(scope, job))
     }
 
+    /// Pair results of a job by pair index without their match lists (`matches` is `None`):
+    /// what `/poses` and finalize read; the match lists are most of a row's bytes.
+    pub async fn pair_poses(&self, scope: &Scope, job: JobId) -> Result<Vec<PairResult>> {
+        dispatch!(self.pair_poses(scope, job))
+    }
+
     pub async fn pair_result(
         &self,
         scope: &Scope,

@@ -140,6 +140,27 @@ pub(super) fn key_from_row(row: KeyRow) -> Result<ApiKey> {
     })
 }
 
+/// A pair result without its match lists (the bulk of a row), for poses and finalize.
+#[derive(Debug, sqlx::FromRow)]
+pub(super) struct PoseRow {
+    pub(super) job_id: Uuid,
+    pub(super) pair_index: i64,
+    pub(super) frame_i: i64,
+    pub(super) frame_j: i64,
+    pub(super) result: JsonValue,
+}
+
+pub(super) fn pose_from_row(row: PoseRow) -> Result<PairResult> {
+    pair_from_row(PairRow {
+        job_id: row.job_id,
+        pair_index: row.pair_index,
+        frame_i: row.frame_i,
+        frame_j: row.frame_j,
+        result: row.result,
+        matches: None,
+    })
+}
+
 /// An expired lease found by the reaper.
 #[derive(Debug, sqlx::FromRow)]
 pub(super) struct ExpiredRow {
@@ -287,9 +308,9 @@ macro_rules! shared_sql {
         };
         use $crate::store::shared::{
             clip_columns, clip_from_row, i64_from, job_columns, job_error, job_from_row,
-            key_columns, key_from_row, pair_columns, pair_from_row, parse, task_columns,
-            task_from_row, ClipRow, ExpiredRow, JobRow, KeyRow, PairRow, TaskRow, DONE_IF_HELD,
-            REQUEUE_IF_HELD,
+            key_columns, key_from_row, pair_columns, pair_from_row, parse, pose_from_row,
+            task_columns, task_from_row, ClipRow, ExpiredRow, JobRow, KeyRow, PairRow, PoseRow,
+            TaskRow, DONE_IF_HELD, REQUEUE_IF_HELD,
         };
         use $crate::store::{
             Claimed, CompleteOutcome, Completion, CreatedClip, FailOutcome, JobFilter, Lease,
@@ -606,6 +627,20 @@ macro_rules! shared_sql {
                 .await
                 .map_err(Self::db("pair_results"))?;
                 rows.into_iter().map(pair_from_row).collect()
+            }
+
+            pub(in $crate::store) async fn pair_poses(&self, scope: &Scope, job: JobId) -> Result<Vec<PairResult>> {
+                let rows: Vec<PoseRow> = sqlx::query_as(
+                    "SELECT job_id, pair_index, frame_i, frame_j, result FROM pair_results \
+                     WHERE job_id = $1 AND ($2 IS NULL OR EXISTS (SELECT 1 FROM jobs \
+                     WHERE jobs.id = $1 AND jobs.fleet = $2)) ORDER BY pair_index",
+                )
+                .bind(job.as_uuid())
+                .bind(scope.fleet())
+                .fetch_all(&self.pool)
+                .await
+                .map_err(Self::db("pair_poses"))?;
+                rows.into_iter().map(pose_from_row).collect()
             }
 
             pub(in $crate::store) async fn pair_result(&self, scope: &Scope, job: JobId, index: u32) -> Result<Option<PairResult>> {

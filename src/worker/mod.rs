@@ -247,7 +247,7 @@ impl Slot {
             }
             TaskKind::Finalize => TaskInput::Finalize(Box::new(tasks::FinalizeInput {
                 clip,
-                results: store.pair_results(&Scope::BackOffice, job_id).await?,
+                results: store.pair_poses(&Scope::BackOffice, job_id).await?,
                 tasks: store.list_tasks(&Scope::BackOffice, job_id).await?,
             })),
         })

@@ -1189,6 +1189,14 @@ async fn fleet_scope_hides_other_fleets_rows_everywhere(ctx: Ctx) {
     assert!(store.pair_results(&b, job_a).await.unwrap().is_empty());
     assert_eq!(store.pair_results(&a, job_a).await.unwrap().len(), 1);
     assert!(store.pair_result(&b, job_a, 0).await.unwrap().is_none());
+    assert!(store.pair_poses(&b, job_a).await.unwrap().is_empty());
+    let poses = store.pair_poses(&a, job_a).await.unwrap();
+    let mut full = store.pair_results(&a, job_a).await.unwrap();
+    full.iter_mut().for_each(|p| p.matches = None);
+    assert_eq!(
+        poses, full,
+        "pair_poses is pair_results without the match lists"
+    );
     assert!(store.pair_result(&a, job_a, 0).await.unwrap().is_some());
     let listed = |jobs: Vec<dashpose::domain::Job>| jobs.iter().map(|j| j.id).collect::<Vec<_>>();
     let filter = JobFilter::default();
