@@ -5,9 +5,11 @@
 use std::convert::Infallible;
 use std::time::Duration;
 
+use axum::body::Bytes;
 use axum::extract::{Path, Query, State};
-use axum::http::StatusCode;
+use axum::http::{header, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
 use axum::Json;
 use futures::Stream;
 use serde::Deserialize;
@@ -18,7 +20,7 @@ use super::error::{ApiError, ErrorBody, ErrorCode};
 use super::views::*;
 use super::AppState;
 use crate::domain::spec::{MatchRecord, MetricsRecord, PairRecord, TrajectoryPoint};
-use crate::domain::{ClipId, Job, JobId};
+use crate::domain::{ClipId, Job, JobId, JobStatus};
 use crate::store::JobFilter;
 
 /// Default page size of `GET /jobs`.
@@ -127,8 +129,14 @@ pub async fn get_job_poses(
     State(state): State<AppState>,
     caller: Caller,
     Path(id): Path<String>,
-) -> Result<Json<PosesView>, ApiError> {
+) -> Result<Response, ApiError> {
     let job = load_job(&state, &caller, &id).await?;
+    // A succeeded job's body is encoded once and then served from the cache, always after the
+    // scoped lookup above.
+    let json = |body: Bytes| ([(header::CONTENT_TYPE, "application/json")], body).into_response();
+    if let Some(body) = state.poses_cache.get(job.id) {
+        return Ok(json(body));
+    }
     let rows = state.store.pair_poses(&caller.scope, job.id).await?;
     let mut pairs = Vec::with_capacity(rows.len());
     for row in &rows {
@@ -142,12 +150,17 @@ pub async fn get_job_poses(
             .collect(),
         None => Vec::new(),
     };
-    Ok(Json(PosesView {
+    let view = PosesView {
         job_id: job.id.as_uuid(),
         status: job.status.to_string(),
         pairs,
         trajectory,
-    }))
+    };
+    let body = Bytes::from(serde_json::to_vec(&view).map_err(ApiError::internal)?);
+    if job.status == JobStatus::Succeeded {
+        state.poses_cache.insert(job.id, body.clone());
+    }
+    Ok(json(body))
 }
 
 #[derive(Debug, Deserialize, IntoParams)]

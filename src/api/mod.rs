@@ -6,6 +6,7 @@
 //! Paths are the ones fleet clients already call, without a version prefix.
 
 pub mod auth;
+pub mod cache;
 pub mod clips;
 pub mod error;
 pub mod jobs;
@@ -40,6 +41,8 @@ pub struct AppState {
     pub limits: limits::ApiLimits,
     /// Uploads in flight per API key (see [`limits::UploadSlots`]).
     pub uploads: Arc<limits::UploadSlots>,
+    /// Encoded `/poses` bodies of succeeded jobs.
+    pub poses_cache: Arc<cache::BodyCache>,
     pub http: Arc<ops::HttpMetrics>,
 }
 
@@ -59,6 +62,7 @@ impl AppState {
             uploads: Arc::new(limits::UploadSlots::new(
                 crate::config::DEFAULT_MAX_UPLOADS_PER_KEY,
             )),
+            poses_cache: Arc::default(),
             http: Arc::default(),
         }
     }

@@ -1589,6 +1589,12 @@ async fn a_fleet_cannot_see_list_cancel_or_fetch_another_fleets_jobs(backend: Ba
         let (status, body) = svc.get_as(&a, path).await;
         assert_eq!(status, StatusCode::OK, "fleet A reads {path}: {body}");
     }
+    // A's reads filled the poses cache; B is still refused (the scope check comes first).
+    let (status, _) = svc.get_as(&b, &private[1]).await;
+    assert_eq!(status, StatusCode::NOT_FOUND, "cached poses stay scoped");
+    let (_, again) = svc.get_as(&a, &private[1]).await;
+    let (_, first_read) = svc.get_as(&svc.token, &private[1]).await;
+    assert_eq!(again, first_read, "cached and fresh answers agree");
     let (_, page) = svc.get_as(&b, "/jobs").await;
     assert_eq!(page["jobs"], json!([]), "B lists nothing of A's");
     let (_, page) = svc.get_as(&a, "/jobs").await;

@@ -1,0 +1,84 @@
+//! Encoded `GET /jobs/{id}/poses` bodies of succeeded jobs. A succeeded job never changes again
+//! (retry needs a failed or canceled job, cancel a queued or running one, and only leased tasks
+//! write results), so its answer can be kept and sent as stored bytes. The scope check is not
+//! cached: handlers load the job with the caller's scope first and only then look here.
+//! Bounded by total bytes; the oldest entries go first.
+
+use std::collections::{HashMap, VecDeque};
+use std::sync::Mutex;
+
+use axum::body::Bytes;
+
+use crate::domain::JobId;
+
+/// Most bytes of bodies kept in one process.
+pub const MAX_CACHE_BYTES: usize = 64 << 20;
+/// Larger bodies (jobs with tens of thousands of pairs) are not kept.
+pub const MAX_CACHED_BODY_BYTES: usize = 8 << 20;
+
+#[derive(Debug, Default)]
+struct Entries {
+    bodies: HashMap<JobId, Bytes>,
+    /// Insertion order, for eviction.
+    order: VecDeque<JobId>,
+    bytes: usize,
+}
+
+/// Job id → encoded body, shared by every request of one process.
+#[derive(Debug, Default)]
+pub struct BodyCache {
+    entries: Mutex<Entries>,
+}
+
+impl BodyCache {
+    pub fn get(&self, job: JobId) -> Option<Bytes> {
+        let entries = self.entries.lock().unwrap_or_else(|p| p.into_inner());
+        entries.bodies.get(&job).cloned()
+    }
+
+    /// Keeps `body` for `job` (the caller has checked the job is final for good).
+    pub fn insert(&self, job: JobId, body: Bytes) {
+        if body.len() > MAX_CACHED_BODY_BYTES {
+            return;
+        }
+        let mut entries = self.entries.lock().unwrap_or_else(|p| p.into_inner());
+        if entries.bodies.contains_key(&job) {
+            return;
+        }
+        while entries.bytes + body.len() > MAX_CACHE_BYTES {
+            let Some(oldest) = entries.order.pop_front() else {
+                break;
+            };
+            if let Some(evicted) = entries.bodies.remove(&oldest) {
+                entries.bytes -= evicted.len();
+            }
+        }
+        entries.bytes += body.len();
+        entries.order.push_back(job);
+        entries.bodies.insert(job, body);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn oldest_bodies_are_evicted_past_the_byte_bound() {
+        let cache = BodyCache::default();
+        let big = Bytes::from(vec![0u8; MAX_CACHE_BYTES / 2 + 1]);
+        let (a, b) = (JobId::new(), JobId::new());
+        cache.insert(a, big.clone());
+        cache.insert(b, big);
+        assert!(cache.get(a).is_none(), "evicted to stay under the bound");
+        assert!(cache.get(b).is_some());
+        cache.insert(
+            JobId::new(),
+            Bytes::from(vec![0u8; MAX_CACHED_BODY_BYTES + 1]),
+        );
+        assert!(
+            cache.get(b).is_some(),
+            "an oversized body is not kept and evicts nothing"
+        );
+    }
+}
