@@ -66,19 +66,20 @@ mod tests {
     #[test]
     fn oldest_bodies_are_evicted_past_the_byte_bound() {
         let cache = BodyCache::default();
-        let big = Bytes::from(vec![0u8; MAX_CACHE_BYTES / 2 + 1]);
-        let (a, b) = (JobId::new(), JobId::new());
-        cache.insert(a, big.clone());
-        cache.insert(b, big);
-        assert!(cache.get(a).is_none(), "evicted to stay under the bound");
-        assert!(cache.get(b).is_some());
-        cache.insert(
-            JobId::new(),
-            Bytes::from(vec![0u8; MAX_CACHED_BODY_BYTES + 1]),
-        );
+        let body = Bytes::from(vec![0u8; MAX_CACHED_BODY_BYTES]);
+        let fit = MAX_CACHE_BYTES / MAX_CACHED_BODY_BYTES;
+        let jobs: Vec<JobId> = (0..=fit).map(|_| JobId::new()).collect();
+        for &job in &jobs {
+            cache.insert(job, body.clone());
+        }
         assert!(
-            cache.get(b).is_some(),
-            "an oversized body is not kept and evicts nothing"
+            cache.get(jobs[0]).is_none(),
+            "the oldest went to stay under the bound"
         );
+        assert!(jobs[1..].iter().all(|&j| cache.get(j).is_some()));
+        let huge = JobId::new();
+        cache.insert(huge, Bytes::from(vec![0u8; MAX_CACHED_BODY_BYTES + 1]));
+        assert!(cache.get(huge).is_none(), "an oversized body is not kept");
+        assert!(cache.get(jobs[1]).is_some(), "and evicts nothing");
     }
 }
