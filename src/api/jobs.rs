@@ -5,19 +5,22 @@
 use std::convert::Infallible;
 use std::time::Duration;
 
+use axum::body::Bytes;
 use axum::extract::{Path, Query, State};
-use axum::http::StatusCode;
+use axum::http::{header, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
 use axum::Json;
 use futures::Stream;
 use serde::Deserialize;
 use utoipa::IntoParams;
 
+use super::auth::Caller;
 use super::error::{ApiError, ErrorBody, ErrorCode};
 use super::views::*;
 use super::AppState;
 use crate::domain::spec::{MatchRecord, MetricsRecord, PairRecord, TrajectoryPoint};
-use crate::domain::{ClipId, Job, JobId};
+use crate::domain::{ClipId, Job, JobId, JobStatus};
 use crate::store::JobFilter;
 
 /// Default page size of `GET /jobs`.
@@ -29,20 +32,21 @@ fn job_id(id: &str) -> Result<JobId, ApiError> {
     id.parse().map_err(|e| ApiError::invalid("job id", e))
 }
 
-async fn load_job(state: &AppState, id: &str) -> Result<Job, ApiError> {
+/// The job if it exists *and* the caller's scope covers it; another fleet's job is a 404.
+async fn load_job(state: &AppState, caller: &Caller, id: &str) -> Result<Job, ApiError> {
     let id = job_id(id)?;
     state
         .store
-        .get_job(id)
+        .get_job(&caller.scope, id)
         .await?
         .ok_or_else(|| ApiError::not_found("job", id))
 }
 
-async fn job_view(state: &AppState, job: &Job) -> Result<JobView, ApiError> {
+async fn job_view(state: &AppState, caller: &Caller, job: &Job) -> Result<JobView, ApiError> {
     let tasks = if job.timings.is_some() {
         Vec::new()
     } else {
-        state.store.list_tasks(job.id).await?
+        state.store.list_tasks(&caller.scope, job.id).await?
     };
     Ok(JobView::new(job, &tasks))
 }
@@ -69,9 +73,10 @@ pub struct JobListQuery {
 
 /// Lists jobs, newest first.
 #[utoipa::path(get, path = "/jobs", tag = "jobs", params(JobListQuery),
-    responses((status = 200, body = JobPage), (status = 400, body = ErrorBody)))]
+    responses((status = 401, body = ErrorBody, description = "no API key, or an unknown or revoked one"), (status = 200, body = JobPage), (status = 400, body = ErrorBody)))]
 pub async fn list_jobs(
     State(state): State<AppState>,
+    caller: Caller,
     Query(q): Query<JobListQuery>,
 ) -> Result<Json<JobPage>, ApiError> {
     let limit = q.limit.unwrap_or(DEFAULT_PAGE);
@@ -91,13 +96,13 @@ pub async fn list_jobs(
             .transpose()?,
         limit,
     };
-    let jobs = state.store.list_jobs(&filter).await?;
+    let jobs = state.store.list_jobs(&caller.scope, &filter).await?;
     let next_cursor = (jobs.len() as u32 == limit)
         .then(|| jobs.last().map(|j| j.id.to_string()))
         .flatten();
     let mut views = Vec::with_capacity(jobs.len());
     for job in &jobs {
-        views.push(job_view(&state, job).await?);
+        views.push(job_view(&state, &caller, job).await?);
     }
     Ok(Json(JobPage {
         jobs: views,
@@ -107,24 +112,32 @@ pub async fn list_jobs(
 
 /// Status, stage, progress, timings and error of a job.
 #[utoipa::path(get, path = "/jobs/{id}", tag = "jobs", params(("id" = Uuid, Path, description = "job id")),
-    responses((status = 200, body = JobView), (status = 404, body = ErrorBody)))]
+    responses((status = 401, body = ErrorBody, description = "no API key, or an unknown or revoked one"), (status = 200, body = JobView), (status = 404, body = ErrorBody)))]
 pub async fn get_job(
     State(state): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Result<Json<JobView>, ApiError> {
-    let job = load_job(&state, &id).await?;
-    Ok(Json(job_view(&state, &job).await?))
+    let job = load_job(&state, &caller, &id).await?;
+    Ok(Json(job_view(&state, &caller, &job).await?))
 }
 
 /// Poses of every estimated pair, and the chained per-frame trajectory once finalized.
 #[utoipa::path(get, path = "/jobs/{id}/poses", tag = "results", params(("id" = Uuid, Path, description = "job id")),
-    responses((status = 200, body = PosesView), (status = 404, body = ErrorBody)))]
+    responses((status = 401, body = ErrorBody, description = "no API key, or an unknown or revoked one"), (status = 200, body = PosesView), (status = 404, body = ErrorBody)))]
 pub async fn get_job_poses(
     State(state): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
-) -> Result<Json<PosesView>, ApiError> {
-    let job = load_job(&state, &id).await?;
-    let rows = state.store.pair_results(job.id).await?;
+) -> Result<Response, ApiError> {
+    let job = load_job(&state, &caller, &id).await?;
+    // A succeeded job's body is encoded once and then served from the cache, always after the
+    // scoped lookup above.
+    let json = |body: Bytes| ([(header::CONTENT_TYPE, "application/json")], body).into_response();
+    if let Some(body) = state.poses_cache.get(job.id) {
+        return Ok(json(body));
+    }
+    let rows = state.store.pair_poses(&caller.scope, job.id).await?;
     let mut pairs = Vec::with_capacity(rows.len());
     for row in &rows {
         let record: PairRecord = decode("pair result", &row.result)?;
@@ -137,12 +150,17 @@ pub async fn get_job_poses(
             .collect(),
         None => Vec::new(),
     };
-    Ok(Json(PosesView {
+    let view = PosesView {
         job_id: job.id.as_uuid(),
         status: job.status.to_string(),
         pairs,
         trajectory,
-    }))
+    };
+    let body = Bytes::from(serde_json::to_vec(&view).map_err(ApiError::internal)?);
+    if job.status == JobStatus::Succeeded {
+        state.poses_cache.insert(job.id, body.clone());
+    }
+    Ok(json(body))
 }
 
 #[derive(Debug, Deserialize, IntoParams)]
@@ -155,16 +173,17 @@ pub struct MatchesQuery {
 /// Keypoints, matches and inlier flags of one pair.
 #[utoipa::path(get, path = "/jobs/{id}/matches", tag = "results",
     params(("id" = Uuid, Path, description = "job id"), MatchesQuery),
-    responses((status = 200, body = MatchesView), (status = 404, body = ErrorBody)))]
+    responses((status = 401, body = ErrorBody, description = "no API key, or an unknown or revoked one"), (status = 200, body = MatchesView), (status = 404, body = ErrorBody)))]
 pub async fn get_job_matches(
     State(state): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
     Query(q): Query<MatchesQuery>,
 ) -> Result<Json<MatchesView>, ApiError> {
-    let job = load_job(&state, &id).await?;
+    let job = load_job(&state, &caller, &id).await?;
     let row = state
         .store
-        .pair_result(job.id, q.pair)
+        .pair_result(&caller.scope, job.id, q.pair)
         .await?
         .ok_or_else(|| ApiError::not_found("pair", format!("{} of job {}", q.pair, job.id)))?;
     let matches = match &row.matches {
@@ -176,14 +195,15 @@ pub async fn get_job_matches(
 
 /// AUC@5/10/20 and per-pair errors against the uploaded ground truth.
 #[utoipa::path(get, path = "/jobs/{id}/metrics", tag = "results", params(("id" = Uuid, Path, description = "job id")),
-    responses((status = 200, body = MetricsView), (status = 404, body = ErrorBody,
+    responses((status = 401, body = ErrorBody, description = "no API key, or an unknown or revoked one"), (status = 200, body = MetricsView), (status = 404, body = ErrorBody,
         description = "unknown job, or the clip came without ground truth"),
         (status = 409, body = ErrorBody, description = "the job has not finished")))]
 pub async fn get_job_metrics(
     State(state): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Result<Json<MetricsView>, ApiError> {
-    let job = load_job(&state, &id).await?;
+    let job = load_job(&state, &caller, &id).await?;
     match &job.metrics {
         Some(m) => Ok(Json(decode::<MetricsRecord>("metrics", m)?.into())),
         None if !job.status.is_final() => Err(ApiError::new(
@@ -205,22 +225,23 @@ pub async fn get_job_metrics(
 
 /// Server-sent events: a `progress` event (a job object) whenever the job changes, then `end`.
 #[utoipa::path(get, path = "/jobs/{id}/events", tag = "jobs", params(("id" = Uuid, Path, description = "job id")),
-    responses((status = 200, content_type = "text/event-stream", body = String,
+    responses((status = 401, body = ErrorBody, description = "no API key, or an unknown or revoked one"), (status = 200, content_type = "text/event-stream", body = String,
         description = "`event: progress` with a job object per change; `event: end` when final"),
         (status = 404, body = ErrorBody)))]
 pub async fn get_job_events(
     State(state): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, ApiError> {
-    let job = load_job(&state, &id).await?;
+    let job = load_job(&state, &caller, &id).await?;
     // (state, last seen updated_at, finished)
-    let init = (state, job.id, None, false);
-    let stream = futures::stream::unfold(init, |(state, id, last, finished)| async move {
+    let init = (state, caller, job.id, None, false);
+    let stream = futures::stream::unfold(init, |(state, caller, id, last, finished)| async move {
         if finished {
             return None;
         }
         loop {
-            let job = match state.store.get_job(id).await {
+            let job = match state.store.get_job(&caller.scope, id).await {
                 Ok(Some(job)) => job,
                 Ok(None) => return None,
                 Err(err) => {
@@ -233,7 +254,7 @@ pub async fn get_job_events(
                 tokio::time::sleep(EVENTS_POLL).await;
                 continue;
             }
-            let view = match job_view(&state, &job).await {
+            let view = match job_view(&state, &caller, &job).await {
                 Ok(v) => v,
                 Err(_) => return None,
             };
@@ -243,7 +264,10 @@ pub async fn get_job_events(
                 Ok(event) => event,
                 Err(_) => Event::default().event("progress"),
             };
-            return Some((Ok(event), (state, id, Some(job.updated_at), finished)));
+            return Some((
+                Ok(event),
+                (state, caller, id, Some(job.updated_at), finished),
+            ));
         }
     });
     let with_end = futures::StreamExt::chain(
@@ -255,39 +279,45 @@ pub async fn get_job_events(
 
 /// Cancels a queued or running job; its open tasks stop counting.
 #[utoipa::path(post, path = "/jobs/{id}/cancel", tag = "jobs", params(("id" = Uuid, Path, description = "job id")),
-    responses((status = 200, body = JobView), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
+    responses((status = 401, body = ErrorBody, description = "no API key, or an unknown or revoked one"), (status = 200, body = JobView), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
 pub async fn cancel_job(
     State(state): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Result<Json<JobView>, ApiError> {
-    let job = state.store.cancel_job(job_id(&id)?).await?;
-    Ok(Json(job_view(&state, &job).await?))
+    let job = state.store.cancel_job(&caller.scope, job_id(&id)?).await?;
+    Ok(Json(job_view(&state, &caller, &job).await?))
 }
 
 /// Requeues a failed or canceled job; finished pairs are kept.
 #[utoipa::path(post, path = "/jobs/{id}/retry", tag = "jobs", params(("id" = Uuid, Path, description = "job id")),
-    responses((status = 202, body = JobView), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
+    responses((status = 401, body = ErrorBody, description = "no API key, or an unknown or revoked one"), (status = 202, body = JobView), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
 pub async fn retry_job(
     State(state): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Result<(StatusCode, Json<JobView>), ApiError> {
-    let job = state.store.retry_job(job_id(&id)?).await?;
-    Ok((StatusCode::ACCEPTED, Json(job_view(&state, &job).await?)))
+    let job = state.store.retry_job(&caller.scope, job_id(&id)?).await?;
+    Ok((
+        StatusCode::ACCEPTED,
+        Json(job_view(&state, &caller, &job).await?),
+    ))
 }
 
 /// An uploaded clip and its jobs.
 #[utoipa::path(get, path = "/clips/{id}", tag = "clips", params(("id" = Uuid, Path, description = "clip id")),
-    responses((status = 200, body = ClipView), (status = 404, body = ErrorBody)))]
+    responses((status = 401, body = ErrorBody, description = "no API key, or an unknown or revoked one"), (status = 200, body = ClipView), (status = 404, body = ErrorBody)))]
 pub async fn get_clip(
     State(state): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Result<Json<ClipView>, ApiError> {
     let id: ClipId = id.parse().map_err(|e| ApiError::invalid("clip id", e))?;
     let clip = state
         .store
-        .get_clip(id)
+        .get_clip(&caller.scope, id)
         .await?
         .ok_or_else(|| ApiError::not_found("clip", id))?;
-    let jobs = state.store.jobs_of_clip(id).await?;
+    let jobs = state.store.jobs_of_clip(&caller.scope, id).await?;
     Ok(Json(ClipView::new(&clip, &jobs)))
 }

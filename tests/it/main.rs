@@ -2,7 +2,9 @@
 
 mod api;
 mod cli;
+mod crash;
 mod eval;
+mod fuzz;
 mod learned;
 mod regressor;
 mod store;
