@@ -5,9 +5,11 @@
 use std::convert::Infallible;
 use std::time::Duration;
 
+use axum::body::Bytes;
 use axum::extract::{Path, Query, State};
-use axum::http::StatusCode;
+use axum::http::{header, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
 use axum::Json;
 use futures::Stream;
 use serde::Deserialize;
@@ -18,7 +20,7 @@ use super::error::{ApiError, ErrorBody, ErrorCode};
 use super::views::*;
 use super::AppState;
 use crate::domain::spec::{MatchRecord, MetricsRecord, PairRecord, TrajectoryPoint};
-use crate::domain::{ClipId, Job, JobId, PairResult};
+use crate::domain::{ClipId, Job, JobId, JobStatus, PairResult};
 use crate::store::JobFilter;
 
 /// Default page size of `GET /jobs`.
@@ -143,9 +145,20 @@ pub async fn get_job_poses(
     State(state): State<AppState>,
     caller: Caller,
     Path(id): Path<String>,
-) -> Result<Json<PosesView>, ApiError> {
+) -> Result<Response, ApiError> {
     let job = load_job(&state, &caller, &id).await?;
-    Ok(Json(poses_view(&state, &caller, &job).await?))
+    // A succeeded job's body is encoded once and then served from the cache, always after the
+    // scoped lookup above.
+    let json = |body: Bytes| ([(header::CONTENT_TYPE, "application/json")], body).into_response();
+    if let Some(body) = state.poses_cache.get(job.id) {
+        return Ok(json(body));
+    }
+    let view = poses_view(&state, &caller, &job).await?;
+    let body = Bytes::from(serde_json::to_vec(&view).map_err(ApiError::internal)?);
+    if job.status == JobStatus::Succeeded {
+        state.poses_cache.insert(job.id, body.clone());
+    }
+    Ok(json(body))
 }
 
 /// Pairs and trajectory of a job as `/poses` serves them (the dashboard's job page reads them too).
@@ -154,7 +167,7 @@ pub(crate) async fn poses_view(
     caller: &Caller,
     job: &Job,
 ) -> Result<PosesView, ApiError> {
-    let rows = state.store.pair_results(&caller.scope, job.id).await?;
+    let rows = state.store.pair_poses(&caller.scope, job.id).await?;
     let mut pairs = Vec::with_capacity(rows.len());
     for row in &rows {
         let record: PairRecord = decode("pair result", &row.result)?;

@@ -461,7 +461,8 @@ fn parse_flag(field: &str, v: Option<&str>) -> Result<bool, ApiError> {
         ("k" = u32, Path, description = "pair index (`index` in `/poses`)"), MatchPictureQuery),
     responses((status = 200, content_type = "image/png",
             description = "frame i left, frame j right; header `x-epipolar-source`: `prior`, `estimate` or `none`"),
-        (status = 400, body = ErrorBody), (status = 401, body = ErrorBody),
+        (status = 400, body = ErrorBody),
+        (status = 401, body = ErrorBody, description = "no API key, or an unknown or revoked one"),
         (status = 404, body = ErrorBody, description = "unknown job or pair, or another fleet's")))]
 pub async fn get_pair_matches_png(
     State(state): State<AppState>,
