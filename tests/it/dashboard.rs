@@ -74,8 +74,13 @@ impl Served {
             name: "dashboard-test".into(),
             ..WorkerConfig::default()
         };
-        let pool = WorkerPool::spawn(store, blobs, config, pipeline_factory(pipeline_config()))
-            .expect("workers");
+        let pool = WorkerPool::spawn(
+            store,
+            blobs,
+            config,
+            pipeline_factory(PipelineConfig::default()),
+        )
+        .expect("workers");
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
             .await
             .expect("bind");
@@ -192,22 +197,6 @@ impl Served {
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
     }
-}
-
-/// The service's default pipeline, with the motion prior only when its model file is present
-/// (the regressor's ONNX is produced by training and may not be there yet): these tests are
-/// about the pages, and check the prior's epipolar lines whenever the pairs carry a prior.
-fn pipeline_config() -> PipelineConfig {
-    let mut config = PipelineConfig::default();
-    let model = dashpose::pipeline::prior::default_model_path();
-    if config.prior && !model.is_file() {
-        eprintln!(
-            "dashboard tests: {} is absent; running without the motion prior",
-            model.display()
-        );
-        config.prior = false;
-    }
-    config
 }
 
 fn text(body: &[u8]) -> String {
