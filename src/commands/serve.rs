@@ -137,7 +137,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             store.clone(),
             blobs.clone(),
             worker_config(&settings.worker, "dashpose-serve"),
-            pipeline_factory(PipelineConfig::default()),
+            pipeline_factory(PipelineConfig::service()),
         )?;
         let state = AppState::new(
             store,

@@ -29,7 +29,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             store,
             blobs,
             worker_config(&worker, "dashpose-worker"),
-            pipeline_factory(PipelineConfig::default()),
+            pipeline_factory(PipelineConfig::service()),
         )?;
         tracing::info!(
             "worker running: {} compute threads on {} ({})",

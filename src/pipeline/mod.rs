@@ -207,6 +207,16 @@ impl Default for PipelineConfig {
 }
 
 impl PipelineConfig {
+    /// What the service's workers run: the default stages plus guided re-matching in the motion
+    /// prior's epipolar band (measured in README "Motion prior": KITTI 06 degraded AUC@5 0.640 →
+    /// 0.747, clean 0.936 → 0.937). `eval` keeps it off by default so its modes stay the paper's
+    /// ablations (`--guided` turns it on).
+    pub fn service() -> Self {
+        let mut config = Self::default();
+        config.matching.guided = true;
+        config
+    }
+
     pub fn computes_prior(&self) -> bool {
         self.prior || self.mode.needs_prior()
     }

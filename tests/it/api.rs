@@ -1035,7 +1035,7 @@ async fn a_panicking_task_fails_its_job_and_the_thread_serves_on(backend: Backen
 }
 
 async fn real_pipeline_job_succeeds_with_every_pair_served(backend: Backend) {
-    let Some(svc) = Svc::start(backend, Some(pipeline_factory(PipelineConfig::default()))).await
+    let Some(svc) = Svc::start(backend, Some(pipeline_factory(PipelineConfig::service()))).await
     else {
         return;
     };
