@@ -4,7 +4,8 @@
 
 use crate::cli::{dashpose, shared_data};
 
-fn json(o: &std::process::Output) -> serde_json::Value {
+/// The JSON object a successful `dashpose` run printed (fails the test with its stderr otherwise).
+pub fn json(o: &std::process::Output) -> serde_json::Value {
     assert!(
         o.status.success(),
         "stderr: {}",

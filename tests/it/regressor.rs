@@ -1,18 +1,14 @@
 //! The motion-prior regressor end to end through the binary: `dashpose eval --mode regressor` on
 //! a sequence the regressor never saw (the generator's built-in curving drive, not one of the
-//! shared trajectories it was trained on) must recover most of each pair's rotation and its
-//! direction of travel; on the shared KITTI 06 frames (when present) it must beat a floor.
+//! shared trajectories it was trained on) must recover part of each pair's rotation (more than an
+//! input-blind output can) and its direction of travel; on the shared KITTI 06 frames (when
+//! present) it must beat a floor.
 
 use crate::cli::{dashpose, shared_data};
+use crate::eval::json;
 
 fn eval_json(args: &[&str]) -> serde_json::Value {
-    let o = dashpose(args);
-    assert!(
-        o.status.success(),
-        "stderr: {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    serde_json::from_slice(&o.stdout).expect("stdout is one JSON object")
+    json(&dashpose(args))
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
