@@ -7,7 +7,8 @@ use std::process::ExitCode;
 use anyhow::Context;
 
 use crate::eval::{evaluate, format_table, EvalOptions};
-use crate::pipeline::{FeatureKind, Mode, PipelineConfig};
+use crate::pipeline::matcher::MATCHER_KEYPOINTS;
+use crate::pipeline::{FeatureKind, MatcherKind, Mode, PipelineConfig, DEFAULT_MAX_KEYPOINTS};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -35,16 +36,31 @@ pub struct Args {
     /// Re-match inside the motion prior's epipolar band (implies the prior).
     #[arg(long)]
     guided: bool,
+    /// Matcher: learned (attention + Sinkhorn; epipolar encoding in epi-ransac) or mnn (mutual
+    /// nearest neighbours + ratio test).
+    #[arg(long, default_value = "learned")]
+    matcher: String,
+    /// Keypoint budget per frame (default: 1024 for the learned matcher, which was trained and
+    /// sized for it; 4000 for mnn).
+    #[arg(long)]
+    max_keypoints: Option<usize>,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     json: bool,
 }
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    let matcher = args.matcher.parse::<MatcherKind>()?;
+    let default_keypoints = match matcher {
+        MatcherKind::Learned => MATCHER_KEYPOINTS,
+        MatcherKind::Mnn => DEFAULT_MAX_KEYPOINTS,
+    };
     let mut config = PipelineConfig {
         mode: args.mode.parse::<Mode>()?,
         features: args.features.parse::<FeatureKind>()?,
+        matcher,
         prior: args.with_prior || args.guided,
+        max_keypoints: args.max_keypoints.unwrap_or(default_keypoints),
         ..PipelineConfig::default()
     };
     config.matching.guided = args.guided;

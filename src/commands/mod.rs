@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand};
 
 mod estimate;
 mod eval;
+mod features;
 mod keys;
 mod migrate;
 mod openapi;
@@ -39,6 +40,8 @@ pub enum Command {
     Eval(eval::Args),
     /// Estimate the relative pose of one pair of images.
     Estimate(estimate::Args),
+    /// Extract every frame of a folder with the pipeline's feature stage (training input).
+    Features(features::Args),
     /// Render a synthetic dashcam sequence with exact ground truth.
     Synth(synth::Args),
     /// Run the API with in-process workers (SQLite + local blobs by default).
@@ -59,6 +62,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Relpose(args) => relpose::run(args),
         Command::Eval(args) => eval::run(args),
         Command::Estimate(args) => estimate::run(args),
+        Command::Features(args) => features::run(args),
         Command::Synth(args) => synth::run(args),
         Command::Serve(args) => serve::run(args),
         Command::Worker(args) => worker::run(args),

@@ -12,11 +12,22 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use crate::dataset::{self, DatasetError, PairRecord};
-use crate::geometry::{pose_auc, Intrinsics};
-use crate::pipeline::{image_io, Features, Pipeline, PipelineConfig, PipelineError, StageTimings};
+use image::GrayImage;
+use nalgebra::Point2;
+
+use crate::geometry::{
+    fundamental_from_essential, pose_auc, sampson_distance, Intrinsics, RelativePose,
+};
+use crate::pipeline::{
+    image_io, Features, Match, Pipeline, PipelineConfig, PipelineError, StageTimings,
+};
 
 /// The protocol's AUC thresholds, degrees.
 pub const AUC_THRESHOLDS_DEG: [f64; 3] = [5.0, 10.0, 20.0];
+/// A match is "correct" when its Sampson distance under the ground-truth pose is below this,
+/// pixels (SuperGlue's epipolar precision uses 1e-4 in normalised coordinates, ≈ 0.07 px at
+/// KITTI's focal length, too strict for SIFT's localisation; 3 px is the training labels' radius).
+pub const MATCH_PRECISION_PX: f64 = 3.0;
 
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
@@ -59,6 +70,11 @@ pub struct PairOutcome {
     pub prior_trans_err_deg: Option<f64>,
     pub matches: usize,
     pub inliers: usize,
+    /// Share of the matches within [`MATCH_PRECISION_PX`] of the ground-truth epipolar geometry.
+    pub match_precision: Option<f64>,
+    /// Share of the matches whose keypoint in A lies on an independently moving vehicle (only
+    /// for sequences with `dynamic/` masks, as `dashpose synth` writes).
+    pub moving_share: Option<f64>,
     pub failure: Option<String>,
     /// Milliseconds per stage for this pair; `features` counts both frames' extraction.
     pub ms: HashMap<String, f64>,
@@ -104,6 +120,7 @@ impl ErrorSummary {
 pub struct EvalReport {
     pub mode: String,
     pub features: String,
+    pub matcher: String,
     pub sequence: String,
     pub auc5: f64,
     pub auc10: f64,
@@ -118,6 +135,13 @@ pub struct EvalReport {
     /// The same measures for the motion prior of every pair, when the pipeline computed one
     /// (`--mode regressor`, or `--with-prior`).
     pub prior: Option<ErrorSummary>,
+    /// Matches of all pairs within [`MATCH_PRECISION_PX`] of the GT epipolar geometry, over all
+    /// matches (`null` without matches).
+    pub match_precision: Option<f64>,
+    /// Matches on moving vehicles over all matches (`null` without `dynamic/` masks).
+    pub moving_match_share: Option<f64>,
+    /// Mean matches per pair.
+    pub matches_per_pair: f64,
     /// Median milliseconds per pair of each stage, plus `total`.
     pub ms_per_pair: HashMap<String, f64>,
     pub per_pair: Vec<PairOutcome>,
@@ -152,8 +176,13 @@ pub fn evaluate(
     };
     check_frames_exist(seq, &pairs)?;
 
-    let (mode, features) = (config.mode.to_string(), config.features.to_string());
+    let (mode, features, matcher) = (
+        config.mode.to_string(),
+        config.features.to_string(),
+        config.matcher.to_string(),
+    );
     let mut pipeline = Pipeline::new(config)?;
+    let mut masks: HashMap<String, Option<GrayImage>> = HashMap::new();
     let mut cache: HashMap<String, (Features, StageTimings)> = HashMap::new();
     let mut per_pair = Vec::with_capacity(pairs.len());
     for (i, pair) in pairs.iter().enumerate() {
@@ -174,6 +203,10 @@ pub fn evaluate(
         let prior_error = estimate.prior.map(|p| p.error_against(&pair.b_from_a));
         let mut ms: HashMap<String, f64> = timings.stages.iter().cloned().collect();
         ms.insert("total".into(), timings.total_ms());
+        let gt = (&pair.b_from_a, &k_a, &k_b);
+        let mask = masks
+            .entry(pair.name_a.clone())
+            .or_insert_with(|| moving_mask(seq, &pair.name_a));
         per_pair.push(PairOutcome {
             name_a: pair.name_a.clone(),
             name_b: pair.name_b.clone(),
@@ -185,12 +218,60 @@ pub fn evaluate(
             prior_trans_err_deg: prior_error.map(|e| e.translation_deg),
             matches: estimate.matches.len(),
             inliers: estimate.num_inliers,
+            match_precision: match_precision(&estimate.matches, fa, fb, gt),
+            moving_share: mask
+                .as_ref()
+                .and_then(|m| moving_share(&estimate.matches, fa, m)),
             failure: estimate.failure.clone(),
             ms,
         });
         progress(i + 1, pairs.len());
     }
-    Ok(summarize(mode, features, seq, per_pair))
+    Ok(summarize(mode, features, matcher, seq, per_pair))
+}
+
+/// The `dynamic/` mask of frame `name` (same stem, `.png`), when the sequence has one.
+fn moving_mask(seq: &Path, name: &str) -> Option<GrayImage> {
+    let stem = Path::new(name).file_stem()?;
+    let path = seq.join("dynamic").join(stem).with_extension("png");
+    image::open(path).ok().map(|i| i.to_luma8())
+}
+
+fn match_precision(
+    matches: &[Match],
+    a: &Features,
+    b: &Features,
+    (b_from_a, k_a, k_b): (&RelativePose, &Intrinsics, &Intrinsics),
+) -> Option<f64> {
+    let f = fundamental_from_essential(&b_from_a.essential(), k_a, k_b);
+    let correct = matches
+        .iter()
+        .filter(|m| {
+            let (pa, pb) = (&a.keypoints[m.a as usize], &b.keypoints[m.b as usize]);
+            let (pa, pb) = (
+                Point2::new(pa.x as f64, pa.y as f64),
+                Point2::new(pb.x as f64, pb.y as f64),
+            );
+            sampson_distance(&f, &pa, &pb) < MATCH_PRECISION_PX
+        })
+        .count();
+    share(correct, matches.len())
+}
+
+fn moving_share(matches: &[Match], a: &Features, mask: &GrayImage) -> Option<f64> {
+    let moving = matches
+        .iter()
+        .filter(|m| {
+            let k = &a.keypoints[m.a as usize];
+            let (x, y) = (k.x.round() as u32, k.y.round() as u32);
+            x < mask.width() && y < mask.height() && mask.get_pixel(x, y)[0] > 0
+        })
+        .count();
+    share(moving, matches.len())
+}
+
+fn share(part: usize, whole: usize) -> Option<f64> {
+    (whole > 0).then(|| part as f64 / whole as f64)
 }
 
 fn pair_intrinsics(pair: &PairRecord, calib: Option<Intrinsics>) -> (Intrinsics, Intrinsics) {
@@ -223,6 +304,7 @@ fn check_frames_exist(seq: &Path, pairs: &[PairRecord]) -> Result<(), EvalError>
 pub fn summarize(
     mode: String,
     features: String,
+    matcher: String,
     seq: &Path,
     per_pair: Vec<PairOutcome>,
 ) -> EvalReport {
@@ -254,9 +336,25 @@ pub fn summarize(
             (s.clone(), median(&values).unwrap_or(0.0))
         })
         .collect();
+    // Pooled over all matches: a pair's share weighs by its match count.
+    let pooled = |share: fn(&PairOutcome) -> Option<f64>| {
+        let (part, whole) = per_pair
+            .iter()
+            .fold((0.0, 0usize), |(p, w), o| match share(o) {
+                Some(s) => (p + s * o.matches as f64, w + o.matches),
+                None => (p, w),
+            });
+        (whole > 0).then(|| part / whole as f64)
+    };
+    let matches_per_pair =
+        per_pair.iter().map(|p| p.matches as f64).sum::<f64>() / per_pair.len().max(1) as f64;
     EvalReport {
         mode,
         features,
+        matcher,
+        match_precision: pooled(|p| p.match_precision),
+        moving_match_share: pooled(|p| p.moving_share),
+        matches_per_pair,
         sequence: seq.display().to_string(),
         auc5: pose.auc5,
         auc10: pose.auc10,
@@ -290,12 +388,13 @@ pub fn median(values: &[f64]) -> Option<f64> {
 /// The human-readable table `dashpose eval` prints without `--json`.
 pub fn format_table(r: &EvalReport) -> String {
     let mut out = format!(
-        "sequence {}  mode {}  features {}\n\
+        "sequence {}  mode {}  features {}  matcher {}\n\
          pairs {}  failures {}  median error {}\n\
          AUC@5   AUC@10  AUC@20\n{:.4}  {:.4}  {:.4}\n",
         r.sequence,
         r.mode,
         r.features,
+        r.matcher,
         r.pairs,
         r.failures,
         r.median_err_deg
@@ -338,8 +437,10 @@ mod tests {
             prior_err_deg: err.map(|e| e * 2.0),
             prior_rot_err_deg: err.map(|e| e * 2.0),
             prior_trans_err_deg: err.map(|e| e * 2.0),
-            matches: 0,
+            matches: 10,
             inliers: 0,
+            match_precision: err.map(|e| 1.0 / e),
+            moving_share: None,
             failure: err.is_none().then(|| "no pose".into()),
             ms: [("total".to_string(), total)].into_iter().collect(),
         }
@@ -350,6 +451,7 @@ mod tests {
         let r = summarize(
             "ransac".into(),
             "sift".into(),
+            "mnn".into(),
             Path::new("seq"),
             vec![
                 outcome(Some(1.0), 3.0),
@@ -369,6 +471,9 @@ mod tests {
             "over the pairs with a pose"
         );
         assert_eq!(r.ms_per_pair["total"], 5.0);
+        // (1 + 1/3) · 10 correct of the 20 matches of the two pairs that report a precision.
+        assert!((r.match_precision.unwrap() - 2.0 / 3.0).abs() < 1e-12);
+        assert_eq!(r.moving_match_share, None, "no masks, no share");
         let prior = r.prior.expect("pairs carry prior errors");
         assert_eq!((prior.failures, prior.median_err_deg), (1, Some(6.0)));
     }

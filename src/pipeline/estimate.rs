@@ -1,5 +1,6 @@
-//! Pair estimation for the modes that exist: match the two frames' features (and, with
-//! `matching.guided` and a motion prior, re-match inside the prior's epipolar band), then robustly
+//! Pair estimation for the modes that exist: match the two frames' features — with the learned
+//! matcher (epipolar encoding of the prior in epi-ransac), or by mutual nearest neighbours and,
+//! with `matching.guided` and a motion prior, a re-match inside the prior's epipolar band — then robustly
 //! estimate `T_b_a` with the geometry core's RANSAC. The result carries everything the service
 //! stores and serves for a pair (pose, matches, inlier flags, timings) and, when no pose could be
 //! found, the reason.
@@ -7,6 +8,7 @@
 use nalgebra::Point2;
 
 use super::features::Features;
+use super::matcher::LearnedMatcher;
 use super::matching::{adaptive_band_px, match_guided, match_mutual_nearest, Match};
 use super::timings::StageTimings;
 use super::PipelineConfig;
@@ -35,10 +37,13 @@ pub struct PairEstimate {
     pub timings: StageTimings,
 }
 
-/// Matches `a` against `b` and estimates the pose; never panics on degenerate input. `prior`
-/// guides the matching when `config.matching.guided` is set.
+/// Matches `a` against `b` and estimates the pose; never panics on degenerate input. `matcher`
+/// is the learned matcher when the config asks for it (it then sees `prior`'s epipolar lines in
+/// epi-ransac); otherwise `prior` guides nearest-neighbour matching when `config.matching.guided`
+/// is set.
 pub fn estimate_pair(
     config: &PipelineConfig,
+    matcher: Option<&mut LearnedMatcher>,
     a: &Features,
     b: &Features,
     k_a: &Intrinsics,
@@ -46,10 +51,24 @@ pub fn estimate_pair(
     prior: Option<&RelativePose>,
 ) -> PairEstimate {
     let mut out = PairEstimate::default();
-    out.matches = out
-        .timings
-        .time("matching", || match_mutual_nearest(a, b, &config.matching));
-    if let (true, Some(prior)) = (config.matching.guided, prior) {
+    if let Some(matcher) = matcher {
+        let lines_from = prior.filter(|_| config.encodes_epipolar_lines());
+        match out.timings.time("matching", || {
+            matcher.match_pair(a, b, k_a, k_b, lines_from)
+        }) {
+            Ok(matches) => out.matches = matches,
+            Err(err) => {
+                out.failure = Some(format!("matcher: {err}"));
+                return out;
+            }
+        }
+    } else {
+        out.matches = out
+            .timings
+            .time("matching", || match_mutual_nearest(a, b, &config.matching));
+    }
+    let guided = config.matching.guided && config.matcher == super::MatcherKind::Mnn;
+    if let (true, Some(prior)) = (guided, prior) {
         out.matches = out.timings.time("guided_matching", || {
             let f = fundamental_from_essential(&prior.essential(), k_a, k_b);
             let band = adaptive_band_px(a, b, &out.matches, &f);

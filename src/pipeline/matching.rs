@@ -40,6 +40,10 @@ pub struct Match {
     pub b: u32,
     /// Descriptor distance (L2, unit descriptors → in [0, 2]).
     pub distance: f32,
+    /// The matcher's belief in the match, in [0, 1]: the learned matcher's assignment
+    /// probability; for nearest-neighbour matching the descriptor cosine `1 - distance²/2`.
+    #[serde(default)]
+    pub confidence: f32,
 }
 
 /// Options of [`match_mutual_nearest`].
@@ -210,6 +214,7 @@ fn match_gated<G: Gate>(
                 a: i as u32,
                 b: j,
                 distance: d1,
+                confidence: s1.clamp(0.0, 1.0),
             })
         })
         .collect()
@@ -358,6 +363,7 @@ mod tests {
                 a: i,
                 b: i,
                 distance: 0.0,
+                confidence: 1.0,
             })
             .collect();
         // Line distances 2, 5, 10 px: median 5 -> band 15 px.

@@ -18,6 +18,7 @@ pub mod estimate;
 pub mod features;
 pub mod image_io;
 pub mod learned;
+pub mod matcher;
 pub mod matching;
 pub mod onnx;
 pub mod prior;
@@ -79,7 +80,7 @@ impl PipelineError {
 pub enum Mode {
     /// 0: the regressed motion prior is the answer.
     Regressor,
-    /// 1: matcher without prior + RANSAC (until the learned matcher lands: mutual NN + ratio).
+    /// 1: matcher without prior + RANSAC.
     Ransac,
     /// 2: matcher with epipolar-line encoding + RANSAC.
     EpiRansac,
@@ -178,6 +179,49 @@ impl fmt::Display for FeatureKind {
     }
 }
 
+/// Which matcher pairs the keypoints.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MatcherKind {
+    /// Mutual nearest neighbours + ratio test (`matching.rs`), optionally re-matched in the
+    /// prior's epipolar band (`MatchOptions::guided`).
+    Mnn,
+    /// The learned attention matcher (`matcher.rs`); the epipolar encoding is on in the modes
+    /// that use the prior for matching (epi-ransac, full).
+    Learned,
+}
+
+impl MatcherKind {
+    pub const NAMES: &'static str = "mnn, learned";
+
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            MatcherKind::Mnn => "mnn",
+            MatcherKind::Learned => "learned",
+        }
+    }
+}
+
+impl FromStr for MatcherKind {
+    type Err = PipelineError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "mnn" => Ok(MatcherKind::Mnn),
+            "learned" => Ok(MatcherKind::Learned),
+            _ => Err(PipelineError::UnknownChoice {
+                what: "matcher",
+                value: s.to_string(),
+                expected: MatcherKind::NAMES,
+            }),
+        }
+    }
+}
+
+impl fmt::Display for MatcherKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// Keypoint budget per frame: enough for ~1000 inliers on KITTI, as the peer's 4000 SIFT budget.
 pub const DEFAULT_MAX_KEYPOINTS: usize = 4000;
 
@@ -187,6 +231,7 @@ pub struct PipelineConfig {
     pub mode: Mode,
     pub features: FeatureKind,
     pub max_keypoints: usize,
+    pub matcher: MatcherKind,
     pub matching: MatchOptions,
     pub ransac: RansacOptions,
     /// Compute the motion prior even when the mode does not need it (reported with the pair).
@@ -199,6 +244,7 @@ impl Default for PipelineConfig {
             mode: Mode::Ransac,
             features: FeatureKind::Sift,
             max_keypoints: DEFAULT_MAX_KEYPOINTS,
+            matcher: MatcherKind::Mnn,
             matching: MatchOptions::default(),
             ransac: RansacOptions::default(),
             prior: true,
@@ -220,6 +266,11 @@ impl PipelineConfig {
     pub fn computes_prior(&self) -> bool {
         self.prior || self.mode.needs_prior()
     }
+
+    /// Whether the learned matcher sees the prior's epipolar lines (paper ablations 2 and 4).
+    pub fn encodes_epipolar_lines(&self) -> bool {
+        matches!(self.mode, Mode::EpiRansac | Mode::Full)
+    }
 }
 
 /// One pipeline instance, owned by one compute thread (extractors and the prior hold ONNX
@@ -228,15 +279,24 @@ pub struct Pipeline {
     config: PipelineConfig,
     /// `None` in the regressor mode, which matches nothing.
     extractor: Option<Box<dyn FeatureExtractor>>,
+    /// `Some` when `config.matcher` is learned.
+    matcher: Option<matcher::LearnedMatcher>,
     prior: Option<prior::MotionPrior>,
 }
 
 impl Pipeline {
     /// Builds the stages the config asks for; a stage that does not exist yet is an error.
     pub fn new(config: PipelineConfig) -> Result<Self, PipelineError> {
-        match config.mode {
-            Mode::Ransac | Mode::Regressor => {}
-            other => {
+        match (config.mode, config.matcher) {
+            (Mode::Ransac | Mode::Regressor, _) => {}
+            (Mode::EpiRansac, MatcherKind::Learned) => {}
+            (Mode::EpiRansac, MatcherKind::Mnn) => return Err(PipelineError::ModeUnavailable {
+                mode: Mode::EpiRansac.to_string(),
+                reason:
+                    "the epipolar encoding is part of the learned matcher (use --matcher learned)"
+                        .into(),
+            }),
+            (other, _) => {
                 return Err(PipelineError::ModeUnavailable {
                     mode: other.to_string(),
                     reason: "its learned models have not landed (see README, Status)".into(),
@@ -247,6 +307,10 @@ impl Pipeline {
             true => Some(new_extractor(config.features, config.max_keypoints)?),
             false => None,
         };
+        let matcher = match (config.mode.needs_keypoints(), config.matcher) {
+            (true, MatcherKind::Learned) => Some(matcher::LearnedMatcher::new()?),
+            _ => None,
+        };
         let prior = match config.computes_prior() {
             true => Some(prior::MotionPrior::new()?),
             false => None,
@@ -254,6 +318,7 @@ impl Pipeline {
         Ok(Self {
             config,
             extractor,
+            matcher,
             prior,
         })
     }
@@ -306,7 +371,15 @@ impl Pipeline {
         };
         let mut out = match self.config.mode {
             Mode::Regressor => PairEstimate::default(),
-            _ => estimate::estimate_pair(&self.config, a, b, k_a, k_b, prior_pose.as_ref()),
+            _ => estimate::estimate_pair(
+                &self.config,
+                self.matcher.as_mut(),
+                a,
+                b,
+                k_a,
+                k_b,
+                prior_pose.as_ref(),
+            ),
         };
         match prior {
             Some(Ok(pose)) => out.prior = Some(pose),

@@ -14,7 +14,7 @@ use std::sync::OnceLock;
 
 use ort::environment::Environment;
 use ort::session::builder::GraphOptimizationLevel;
-use ort::session::Session;
+use ort::session::{Session, SessionInputValue};
 use ort::value::TensorRef;
 
 /// Environment variable that overrides the runtime library path.
@@ -146,15 +146,32 @@ impl OnnxModel {
         names: &[&str],
         outputs: &mut [OutputTensor],
     ) -> Result<(), OnnxError> {
+        self.run_inputs(&[(input_shape, input)], names, outputs)
+    }
+
+    /// Runs the model on its inputs in declaration order (shape, data) and copies the named
+    /// outputs into `outputs`. The input list is the only per-run allocation (a few pointers).
+    pub fn run_inputs(
+        &mut self,
+        inputs: &[(&[usize], &[f32])],
+        names: &[&str],
+        outputs: &mut [OutputTensor],
+    ) -> Result<(), OnnxError> {
         let run_error = |reason: String| OnnxError::Run {
             path: self.path.clone(),
             reason,
         };
-        let tensor = TensorRef::from_array_view((input_shape, input))
-            .map_err(|e| run_error(e.to_string()))?;
+        let values = inputs
+            .iter()
+            .map(|&(shape, data)| {
+                TensorRef::from_array_view((shape, data))
+                    .map(SessionInputValue::from)
+                    .map_err(|e| run_error(e.to_string()))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
         let results = self
             .session
-            .run(ort::inputs![tensor])
+            .run(&values[..])
             .map_err(|e| run_error(e.to_string()))?;
         for (name, out) in names.iter().zip(outputs.iter_mut()) {
             let value = results.get(name).ok_or_else(|| OnnxError::Output {

@@ -231,6 +231,7 @@ impl Compute for TableCompute {
                 a: 0,
                 b: 0,
                 distance: 0.0,
+                confidence: 1.0,
             }],
             inliers: vec![true],
             ..PairEstimate::default()

@@ -162,7 +162,9 @@ pub fn normalize(v: &mut [f32], root_sift: bool) {
         return;
     }
     let clamp = norm * MAGNITUDE_CLAMP;
-    v.iter_mut().for_each(|x| *x = x.min(clamp));
+    // Histogram bins are sums of non-negative weights, but rounding can leave a bin at -1e-9;
+    // RootSIFT's square root would turn that into NaN (seen on 3 of 2,960 synthetic frames).
+    v.iter_mut().for_each(|x| *x = x.clamp(0.0, clamp));
     if root_sift {
         let l1 = v.iter().sum::<f32>();
         v.iter_mut().for_each(|x| *x = (*x / l1).sqrt());
@@ -175,6 +177,14 @@ pub fn normalize(v: &mut [f32], root_sift: bool) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_rounding_negative_bin_does_not_make_nan() {
+        let mut v = [0.1f32; DIM];
+        v[7] = -1e-9;
+        normalize(&mut v, true);
+        assert!(v.iter().all(|x| x.is_finite() && *x >= 0.0), "{v:?}");
+    }
 
     #[test]
     fn both_normalisations_give_unit_vectors() {

@@ -1,0 +1,362 @@
+//! The learned matcher (paper III-B) at inference: builds the network's inputs from two frames'
+//! features and an optional motion prior, runs `models/matcher.onnx` (attention layers and the
+//! score matrix), then Sinkhorn with the dustbin and mutual + threshold extraction here in Rust.
+//!
+//! Inputs per frame (as `training/matcher/train.py` builds them): keypoints normalised by K,
+//! detector scores divided by the frame's maximum, the 128-D descriptors, and each keypoint's
+//! epipolar line in the *other* frame under the prior — `E x̂_a` for A's keypoints and
+//! `Eᵀ x̂_b` for B's, `E = [t]ₓ R`, in K-normalised coordinates scaled to unit length — or zero
+//! lines without a prior (the network then adds exactly nothing: paper ablation 1).
+//!
+//! Why Sinkhorn runs here: ONNX Runtime's decomposed logsumexp cost ~48 ms per iteration at
+//! 1024 x 1024 keypoints on the loaded 2-core machine; matrix scaling on `exp(scores)` is two
+//! mat-vecs per iteration. Rows are shifted by their maximum before `exp` (Sinkhorn's plan is
+//! invariant to diagonal scaling), and every row and column holds a dustbin entry of 1 after
+//! the shift, so no sum underflows to zero.
+
+use std::path::{Path, PathBuf};
+
+use nalgebra::{Matrix3, Point2, Vector3};
+
+use super::features::Features;
+use super::matching::Match;
+use super::onnx::{repo_root, OnnxModel, OutputTensor};
+use super::PipelineError;
+use crate::geometry::{Intrinsics, RelativePose};
+
+/// Overrides the committed model (tests and experiments).
+pub const MODEL_ENV: &str = "DASHPOSE_MATCHER_MODEL";
+/// The committed model, relative to the repository root.
+pub const MODEL_RELATIVE: &str = "models/matcher.onnx";
+/// Sinkhorn iterations; must equal `SINKHORN_ITERS` of `training/matcher/model.py`.
+pub const SINKHORN_ITERS: usize = 10;
+/// A match needs this assignment probability (SuperGlue's default).
+pub const MATCH_THRESHOLD: f32 = 0.2;
+/// Keypoints per frame the matcher was trained and sized for (the pipeline extracts this many
+/// when the learned matcher runs).
+pub const MATCHER_KEYPOINTS: usize = 1024;
+/// Descriptor width the network takes (SIFT and the learned extractor both give 128).
+pub const DESCRIPTOR_DIM: usize = 128;
+/// Fewest keypoints per frame worth running the network on.
+const MIN_KEYPOINTS: usize = 2;
+
+/// The model this process uses: `$DASHPOSE_MATCHER_MODEL`, else the committed file.
+pub fn default_model_path() -> PathBuf {
+    match std::env::var_os(MODEL_ENV) {
+        Some(p) if !p.is_empty() => PathBuf::from(p),
+        _ => repo_root().join(MODEL_RELATIVE),
+    }
+}
+
+/// One frame's network inputs, reused across pairs.
+#[derive(Default)]
+struct FrameInputs {
+    kpts: Vec<f32>,
+    scores: Vec<f32>,
+    lines: Vec<f32>,
+}
+
+impl FrameInputs {
+    /// `lines_through`: the matrix taking this frame's normalised keypoints to lines in the
+    /// other frame (`E` for A, `Eᵀ` for B); `None` = no prior.
+    fn fill(&mut self, f: &Features, k: &Intrinsics, lines_through: Option<&Matrix3<f64>>) {
+        let max_score = f
+            .keypoints
+            .iter()
+            .map(|p| p.score)
+            .fold(0.0f32, f32::max)
+            .max(1e-12);
+        self.kpts.clear();
+        self.scores.clear();
+        self.lines.clear();
+        for p in &f.keypoints {
+            let x = k.normalized_from_pixel(&Point2::new(p.x as f64, p.y as f64));
+            self.kpts.extend([x.x as f32, x.y as f32]);
+            self.scores.push(p.score / max_score);
+            let line = lines_through.map_or(Vector3::zeros(), |m| unit_or_zero(m * x));
+            self.lines
+                .extend([line.x as f32, line.y as f32, line.z as f32]);
+        }
+    }
+}
+
+fn unit_or_zero(v: Vector3<f64>) -> Vector3<f64> {
+    let n = v.norm();
+    match n > 1e-12 {
+        true => v / n,
+        false => Vector3::zeros(),
+    }
+}
+
+/// Sinkhorn buffers, reused across pairs (nothing is allocated once they have grown).
+#[derive(Default)]
+struct Sinkhorn {
+    /// `exp(coupling - row max)`, (n+1) x (m+1) row-major, dustbin last.
+    k: Vec<f32>,
+    a: Vec<f32>,
+    b: Vec<f32>,
+    col_sums: Vec<f32>,
+    best_in_row: Vec<(u32, f32)>,
+    best_in_col: Vec<(u32, f32)>,
+}
+
+impl Sinkhorn {
+    /// Runs `iters` iterations on the `n x m` score matrix plus dustbin; afterwards
+    /// [`Sinkhorn::probability`] gives SuperGlue's `exp(log_assignment)`.
+    fn solve(&mut self, scores: &[f32], n: usize, m: usize, dustbin: f32, iters: usize) {
+        let (rows, cols) = (n + 1, m + 1);
+        self.k.clear();
+        self.k.resize(rows * cols, 0.0);
+        for i in 0..rows {
+            let row = &mut self.k[i * cols..(i + 1) * cols];
+            match i < n {
+                true => {
+                    row[..m].copy_from_slice(&scores[i * m..(i + 1) * m]);
+                    row[m] = dustbin;
+                }
+                false => row.fill(dustbin),
+            }
+            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            row.iter_mut().for_each(|v| *v = (*v - max).exp());
+        }
+        // Marginals of SuperGlue's log_mu / log_nu, times (n + m) (the common factor cancels).
+        let mu = |i: usize| if i < n { 1.0 } else { m as f32 };
+        let nu = |j: usize| if j < m { 1.0 } else { n as f32 };
+        self.a.clear();
+        self.a.resize(rows, 1.0);
+        self.b.clear();
+        self.b.resize(cols, 1.0);
+        self.col_sums.clear();
+        self.col_sums.resize(cols, 0.0);
+        for _ in 0..iters {
+            for i in 0..rows {
+                let row = &self.k[i * cols..(i + 1) * cols];
+                let s: f32 = row.iter().zip(&self.b).map(|(k, b)| k * b).sum();
+                self.a[i] = mu(i) / s;
+            }
+            self.col_sums.fill(0.0);
+            for i in 0..rows {
+                let (row, ai) = (&self.k[i * cols..(i + 1) * cols], self.a[i]);
+                self.col_sums
+                    .iter_mut()
+                    .zip(row)
+                    .for_each(|(c, k)| *c += k * ai);
+            }
+            for j in 0..cols {
+                self.b[j] = nu(j) / self.col_sums[j];
+            }
+        }
+    }
+
+    /// Assignment probability of (i, j); rows of keypoints sum to ~1 with their dustbin.
+    fn probability(&self, i: usize, j: usize, cols: usize) -> f32 {
+        self.k[i * cols + j] * self.a[i] * self.b[j]
+    }
+
+    /// Mutual best pairs (dustbin excluded) above `threshold`, with their probabilities; one
+    /// pass keeps every row's and every column's best.
+    fn extract(&mut self, n: usize, m: usize, threshold: f32, out: &mut Vec<(u32, u32, f32)>) {
+        let cols = m + 1;
+        out.clear();
+        self.best_in_col.clear();
+        self.best_in_col.resize(m, (0, f32::NEG_INFINITY));
+        self.best_in_row.clear();
+        for i in 0..n {
+            let mut best = (0u32, f32::NEG_INFINITY);
+            for j in 0..m {
+                let p = self.probability(i, j, cols);
+                if p > best.1 {
+                    best = (j as u32, p);
+                }
+                if p > self.best_in_col[j].1 {
+                    self.best_in_col[j] = (i as u32, p);
+                }
+            }
+            self.best_in_row.push(best);
+        }
+        for (i, &(j, p)) in self.best_in_row.iter().enumerate() {
+            if p > threshold && self.best_in_col[j as usize].0 == i as u32 {
+                out.push((i as u32, j, p));
+            }
+        }
+    }
+}
+
+/// The learned matcher; owns its ONNX session (one per compute thread).
+pub struct LearnedMatcher {
+    model: OnnxModel,
+    a: FrameInputs,
+    b: FrameInputs,
+    outputs: [OutputTensor; 2],
+    sinkhorn: Sinkhorn,
+    found: Vec<(u32, u32, f32)>,
+}
+
+impl LearnedMatcher {
+    /// Opens the default model ([`default_model_path`]).
+    pub fn new() -> Result<Self, PipelineError> {
+        Self::from_model(&default_model_path())
+    }
+
+    pub fn from_model(path: &Path) -> Result<Self, PipelineError> {
+        Ok(Self {
+            model: OnnxModel::open(path)?,
+            a: FrameInputs::default(),
+            b: FrameInputs::default(),
+            outputs: Default::default(),
+            sinkhorn: Sinkhorn::default(),
+            found: Vec::new(),
+        })
+    }
+
+    /// Matches of A against B, best assignment probability in `confidence`; `prior` (`T_b_a`)
+    /// switches the epipolar encoding on.
+    pub fn match_pair(
+        &mut self,
+        a: &Features,
+        b: &Features,
+        k_a: &Intrinsics,
+        k_b: &Intrinsics,
+        prior: Option<&RelativePose>,
+    ) -> Result<Vec<Match>, PipelineError> {
+        for f in [a, b] {
+            if !f.is_empty() && f.descriptor_dim != DESCRIPTOR_DIM {
+                return Err(PipelineError::Extraction(format!(
+                    "the matcher takes {DESCRIPTOR_DIM}-D descriptors, these are {}-D",
+                    f.descriptor_dim
+                )));
+            }
+        }
+        let (n, m) = (a.len(), b.len());
+        if n < MIN_KEYPOINTS || m < MIN_KEYPOINTS {
+            return Ok(Vec::new());
+        }
+        let e = prior.map(|p| p.essential());
+        self.a.fill(a, k_a, e.as_ref());
+        self.b.fill(b, k_b, e.map(|e| e.transpose()).as_ref());
+        let (sa, sb) = ([1, n, 2], [1, m, 2]);
+        let inputs: [(&[usize], &[f32]); 8] = [
+            (&sa, &self.a.kpts),
+            (&[1, n], &self.a.scores),
+            (&[1, n, DESCRIPTOR_DIM], &a.descriptors),
+            (&[1, n, 3], &self.a.lines),
+            (&sb, &self.b.kpts),
+            (&[1, m], &self.b.scores),
+            (&[1, m, DESCRIPTOR_DIM], &b.descriptors),
+            (&[1, m, 3], &self.b.lines),
+        ];
+        self.model
+            .run_inputs(&inputs, &["scores", "dustbin"], &mut self.outputs)?;
+        let [scores, dustbin] = &self.outputs;
+        if scores.data.len() != n * m || dustbin.data.len() != 1 {
+            return Err(PipelineError::Extraction(format!(
+                "matcher model returned scores {:?} and dustbin {:?} for {n} x {m} keypoints",
+                scores.shape, dustbin.shape
+            )));
+        }
+        self.sinkhorn
+            .solve(&scores.data, n, m, dustbin.data[0], SINKHORN_ITERS);
+        self.sinkhorn
+            .extract(n, m, MATCH_THRESHOLD, &mut self.found);
+        Ok(self
+            .found
+            .iter()
+            .map(|&(i, j, p)| Match {
+                a: i,
+                b: j,
+                distance: descriptor_distance(a.descriptor(i as usize), b.descriptor(j as usize)),
+                confidence: p.min(1.0),
+            })
+            .collect())
+    }
+}
+
+fn descriptor_distance(x: &[f32], y: &[f32]) -> f32 {
+    x.iter()
+        .zip(y)
+        .map(|(p, q)| (p - q) * (p - q))
+        .sum::<f32>()
+        .sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// SuperGlue's log-space Sinkhorn, written out plainly (the training code's formula).
+    fn log_sinkhorn(scores: &[f32], n: usize, m: usize, alpha: f32, iters: usize) -> Vec<f64> {
+        let (rows, cols) = (n + 1, m + 1);
+        let z = |i: usize, j: usize| -> f64 {
+            match (i < n, j < m) {
+                (true, true) => scores[i * m + j] as f64,
+                _ => alpha as f64,
+            }
+        };
+        let norm = -((n + m) as f64).ln();
+        let log_mu = |i: usize| if i < n { norm } else { (m as f64).ln() + norm };
+        let log_nu = |j: usize| if j < m { norm } else { (n as f64).ln() + norm };
+        let lse = |v: &mut dyn Iterator<Item = f64>| {
+            let xs: Vec<f64> = v.collect();
+            let mx = xs.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            mx + xs.iter().map(|x| (x - mx).exp()).sum::<f64>().ln()
+        };
+        let (mut u, mut v) = (vec![0.0; rows], vec![0.0; cols]);
+        for _ in 0..iters {
+            for (i, ui) in u.iter_mut().enumerate() {
+                *ui = log_mu(i) - lse(&mut (0..cols).map(|j| z(i, j) + v[j]));
+            }
+            for (j, vj) in v.iter_mut().enumerate() {
+                *vj = log_nu(j) - lse(&mut (0..rows).map(|i| z(i, j) + u[i]));
+            }
+        }
+        (0..rows * cols)
+            .map(|k| {
+                let (i, j) = (k / cols, k % cols);
+                (z(i, j) + u[i] + v[j] - norm).exp()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn matrix_scaling_equals_the_log_space_formula() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let (n, m) = (17, 23);
+        // Scores spanning ±40: the row shift must keep exp() from underflowing whole rows.
+        let scores: Vec<f32> = (0..n * m).map(|_| rng.gen_range(-40.0..40.0)).collect();
+        let want = log_sinkhorn(&scores, n, m, 1.5, SINKHORN_ITERS);
+        let mut s = Sinkhorn::default();
+        s.solve(&scores, n, m, 1.5, SINKHORN_ITERS);
+        for (k, w) in want.iter().enumerate() {
+            let got = s.probability(k / (m + 1), k % (m + 1), m + 1) as f64;
+            // f32 against f64: probabilities agree to 1e-4 absolute.
+            assert!((got - w).abs() < 1e-4, "entry {k}: {got} vs {w}");
+        }
+    }
+
+    #[test]
+    fn extraction_keeps_mutual_pairs_above_the_threshold() {
+        // A clear diagonal for the first 3 rows, row 3 ambiguous between two columns.
+        let (n, m) = (4, 4);
+        let mut scores = vec![-5.0f32; n * m];
+        for i in 0..3 {
+            scores[i * m + i] = 8.0;
+        }
+        scores[3 * m + 3] = 0.0;
+        scores[3 * m + 2] = 0.0;
+        let mut s = Sinkhorn::default();
+        s.solve(&scores, n, m, 1.0, SINKHORN_ITERS);
+        let mut out = Vec::new();
+        s.extract(n, m, MATCH_THRESHOLD, &mut out);
+        let pairs: Vec<(u32, u32)> = out.iter().map(|&(i, j, _)| (i, j)).collect();
+        assert_eq!(pairs, vec![(0, 0), (1, 1), (2, 2)]);
+        assert!(out.iter().all(|&(_, _, p)| p > 0.5 && p <= 1.0 + 1e-4));
+    }
+
+    #[test]
+    fn unit_lines_and_zero_without_prior() {
+        let l = unit_or_zero(Vector3::new(3.0, 4.0, 0.0));
+        assert!((l.norm() - 1.0).abs() < 1e-12);
+        assert_eq!(unit_or_zero(Vector3::zeros()), Vector3::zeros());
+    }
+}

@@ -1,0 +1,284 @@
+"""Trains the matcher on synthetic pairs with ground-truth matches (see data.py).
+
+  PYTHONPATH=. .venv/bin/python -m matcher.train --run-dir runs/matcher --max-minutes 45
+
+Per step: BATCH pairs (i, i +/- g), g in GAPS, from the training sequences (clean and degraded
+renders); each frame keeps TRAIN_KEYPOINTS of its 1024 keypoints (A: a random subset; B: the GT
+partners of A's chosen keypoints, then random others — so the share of keypoints that have a
+partner is the full frame's, not the ~10 % two independent subsets would leave). The motion
+prior is the GT pose perturbed like the regressor's real errors (PRIOR_* below; the model card
+lists the regressor's medians), sometimes grossly wrong, and absent in NO_PRIOR_SHARE of pairs
+(zero lines): one network serves ablations 1 and 2. Loss: SuperGlue's negative log-likelihood
+of the GT assignment (matches, unmatched keypoints to the dustbin). Adam, linear warm-up then
+cosine decay. Validation (fixed val-trajectory pairs, all 1024 keypoints, with and without
+prior) every --val-every steps; best.pt by validation loss.
+"""
+
+import argparse
+import json
+import math
+import os
+import time
+
+import numpy as np
+import torch
+
+from .data import KEYPOINTS, ground_truth, load_split
+from .model import Matcher, extract_matches
+from regressor.geometry import relative_pose
+
+GAPS = np.arange(3, 14)
+BATCH = 8
+TRAIN_KEYPOINTS = 320
+NO_PRIOR_SHARE = 0.25
+GROSS_PRIOR_SHARE = 0.1
+# Log-normal prior errors around the regressor's measured medians (rotation 0.65-3.3 deg,
+# translation direction 0.7-1.8 deg on held-out sequences).
+PRIOR_ROT_MEDIAN_DEG = 1.2
+PRIOR_TRANS_MEDIAN_DEG = 1.5
+PRIOR_LOG_SIGMA = 0.8
+GROSS_ROT_DEG = (4.0, 15.0)
+GROSS_TRANS_DEG = (10.0, 45.0)
+VAL_PAIRS = 64
+
+
+def rotation_about(axis, angle):
+    axis = axis / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+
+
+def perturbed_prior(rng, R, t):
+    """(R, t) as a regressor might have returned it."""
+    if rng.random() < GROSS_PRIOR_SHARE:
+        rot = np.radians(rng.uniform(*GROSS_ROT_DEG))
+        trans = np.radians(rng.uniform(*GROSS_TRANS_DEG))
+    else:
+        rot = np.radians(PRIOR_ROT_MEDIAN_DEG * math.exp(PRIOR_LOG_SIGMA * rng.normal()))
+        trans = np.radians(PRIOR_TRANS_MEDIAN_DEG * math.exp(PRIOR_LOG_SIGMA * rng.normal()))
+    Rp = rotation_about(rng.normal(size=3), rot) @ R
+    t = t / max(np.linalg.norm(t), 1e-12)
+    perp = np.cross(t, rng.normal(size=3))
+    tp = rotation_about(perp, trans) @ t
+    return Rp, tp
+
+
+def epipolar_lines(R, t, Ki_a, Ki_b, xy_a, xy_b):
+    """Unit epipolar lines in K-normalised coordinates: E x_a for A's keypoints (lines in B) and
+    E^T x_b for B's (lines in A), E = [t]x R. The Rust side computes the same."""
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    E = tx @ R
+    na = (Ki_a @ np.c_[xy_a, np.ones(len(xy_a))].T).T
+    nb = (Ki_b @ np.c_[xy_b, np.ones(len(xy_b))].T).T
+    la, lb = (E @ na.T).T, (E.T @ nb.T).T
+    la /= np.maximum(np.linalg.norm(la, axis=1, keepdims=True), 1e-12)
+    lb /= np.maximum(np.linalg.norm(lb, axis=1, keepdims=True), 1e-12)
+    return la.astype(np.float32), lb.astype(np.float32)
+
+
+def normalized(seq, xy):
+    Ki = np.linalg.inv(seq.K)
+    return ((Ki @ np.c_[xy, np.ones(len(xy))].T).T[:, :2]).astype(np.float32)
+
+
+def relative_scores(kp):
+    return (kp[:, 2] / max(kp[:, 2].max(), 1e-12)).astype(np.float32)
+
+
+def choose_subsets(rng, n_a, n_b, matches, n):
+    """A: random n; B: partners of the chosen A keypoints first, then random others."""
+    idx_a = rng.permutation(n_a)[:n]
+    partner = np.full(n_a, -1)
+    partner[matches[:, 0]] = matches[:, 1]
+    chosen = partner[idx_a]
+    first = chosen[chosen >= 0]
+    rest = np.setdiff1d(np.arange(n_b), first)
+    idx_b = np.r_[first, rng.permutation(rest)[: max(0, n - len(first))]].astype(int)
+    return idx_a, rng.permutation(idx_b)
+
+
+def pair_sample(rng, seq, a, b, n, prior: bool):
+    """Tensors of one pair with n keypoints per frame (n=None: all), and its labels."""
+    na, nb = len(seq.kp[a]), len(seq.kp[b])
+    full = ground_truth(seq, a, b, np.arange(na), np.arange(nb))
+    if n is None:
+        idx_a, idx_b = np.arange(na), np.arange(nb)
+    else:
+        idx_a, idx_b = choose_subsets(rng, na, nb, full[0], n)
+    matches, un_a, un_b = ground_truth(seq, a, b, idx_a, idx_b)
+    R, t = relative_pose(seq.poses[a], seq.poses[b])
+    xa, xb = seq.kp[a][idx_a, :2], seq.kp[b][idx_b, :2]
+    Ki = np.linalg.inv(seq.K)
+    if prior:
+        Rp, tp = perturbed_prior(rng, R, t)
+        la, lb = epipolar_lines(Rp, tp, Ki, Ki, xa, xb)
+    else:
+        la, lb = np.zeros((len(xa), 3), np.float32), np.zeros((len(xb), 3), np.float32)
+    ka, kb = seq.kp[a][idx_a], seq.kp[b][idx_b]
+    inputs = [normalized(seq, xa), relative_scores(ka), seq.desc[a][idx_a].astype(np.float32), la,
+              normalized(seq, xb), relative_scores(kb), seq.desc[b][idx_b].astype(np.float32), lb]
+    labels = (matches, un_a, un_b)
+    return inputs, labels, (R, t, xa, xb)
+
+
+def pad(arrs, n):
+    out = []
+    for x in arrs:
+        p = np.zeros((n,) + x.shape[1:], np.float32)
+        p[: len(x)] = x
+        out.append(p)
+    return out
+
+
+def random_pair(rng, seqs):
+    seq = seqs[rng.integers(len(seqs))]
+    g = int(rng.choice(GAPS))
+    a = int(rng.integers(0, len(seq) - g))
+    a, b = (a, a + g) if rng.random() < 0.5 else (a + g, a)
+    return seq, a, b
+
+
+def nll(log_assign, labels):
+    """Mean negative log-likelihood over matched pairs and dustbin assignments, per pair."""
+    losses = []
+    for k, (matches, un_a, un_b) in enumerate(labels):
+        la = log_assign[k]
+        terms = [la[matches[:, 0], matches[:, 1]]]
+        terms.append(la[np.nonzero(un_a)[0], -1])
+        terms.append(la[-1, np.nonzero(un_b)[0]])
+        t = torch.cat(terms)
+        losses.append(-t.mean() if len(t) else la.sum() * 0)
+    return torch.stack(losses).mean()
+
+
+def batch(rng, seqs):
+    inputs, labels = [], []
+    for _ in range(BATCH):
+        seq, a, b = random_pair(rng, seqs)
+        x, y, _ = pair_sample(rng, seq, a, b, TRAIN_KEYPOINTS, prior=rng.random() >= NO_PRIOR_SHARE)
+        inputs.append(pad(x[:4], TRAIN_KEYPOINTS) + pad(x[4:], TRAIN_KEYPOINTS))
+        labels.append(y)
+    tensors = [torch.from_numpy(np.stack([i[k] for i in inputs])) for k in range(8)]
+    return tensors, labels
+
+
+def epipolar_error_px(R, t, K, xa, xb):
+    """Symmetric point-to-epipolar-line distance in pixels under the GT pose."""
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    Ki = np.linalg.inv(K)
+    F = Ki.T @ tx @ R @ Ki
+    pa, pb = np.c_[xa, np.ones(len(xa))], np.c_[xb, np.ones(len(xb))]
+    lb, la = (F @ pa.T).T, (F.T @ pb.T).T
+    num = np.abs(np.sum(pb * lb, 1))
+    return 0.5 * (num / np.linalg.norm(lb[:, :2], axis=1) + num / np.linalg.norm(la[:, :2], axis=1))
+
+
+@torch.no_grad()
+def validate(net, val_pairs):
+    net.eval()
+    out = {}
+    for prior in (False, True):
+        losses, correct, total, gt_total, found, epi_ok = [], 0, 0, 0, 0, 0
+        for seq, a, b, seed in val_pairs:
+            rng = np.random.default_rng(seed)
+            x, y, (R, t, xa, xb) = pair_sample(rng, seq, a, b, None, prior)
+            t_in = [torch.from_numpy(v)[None] for v in x]
+            la = net(*t_in)
+            losses.append(float(nll(la, [y])))
+            m0, _ = extract_matches(la)
+            m0 = m0[0].numpy()
+            pred = np.nonzero(m0 >= 0)[0]
+            gt = {(int(i), int(j)) for i, j in y[0]}
+            correct += sum((int(i), int(m0[i])) in gt for i in pred)
+            found += len(pred)
+            gt_total += len(gt)
+            if len(pred):
+                epi_ok += int((epipolar_error_px(R, t, seq.K, xa[pred], xb[m0[pred]]) < 3.0).sum())
+        key = "prior" if prior else "no_prior"
+        out[key] = {
+            "loss": float(np.mean(losses)),
+            "precision": correct / max(found, 1),
+            "epipolar_precision": epi_ok / max(found, 1),
+            "recall": correct / max(gt_total, 1),
+            "matches_per_pair": found / len(val_pairs),
+        }
+    out["loss"] = 0.5 * (out["prior"]["loss"] + out["no_prior"]["loss"])
+    net.train()
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", default="runs/matcher-data")
+    ap.add_argument("--run-dir", default="runs/matcher")
+    ap.add_argument("--steps", type=int, default=4000)
+    ap.add_argument("--lr", type=float, default=5e-4)
+    ap.add_argument("--warmup", type=int, default=100)
+    ap.add_argument("--max-minutes", type=float, default=45)
+    ap.add_argument("--val-every", type=int, default=250)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--resume", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    os.makedirs(args.run_dir, exist_ok=True)
+    train_seqs = load_split(args.data, "train")
+    val_seqs = load_split(args.data, "val")
+    print(f"train: {len(train_seqs)} sequences, {sum(map(len, train_seqs))} frames; "
+          f"val: {len(val_seqs)} sequences", flush=True)
+    vrng = np.random.default_rng(7)
+    val_pairs = [random_pair(vrng, val_seqs) + (int(vrng.integers(1 << 30)),) for _ in range(VAL_PAIRS)]
+    net = Matcher()
+    opt = torch.optim.Adam(net.parameters(), lr=args.lr)
+    step, best = 0, float("inf")
+    last = os.path.join(args.run_dir, "last.pt")
+    if args.resume and os.path.exists(last):
+        ck = torch.load(last, weights_only=False)
+        net.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["opt"])
+        step, best = ck["step"], ck["best"]
+    rng = np.random.default_rng(step + 1)
+    log = open(os.path.join(args.run_dir, "log.jsonl"), "a")
+    start = time.time()
+    if step == 0:
+        v = validate(net, val_pairs)
+        print(json.dumps({"step": 0, "val": v}), flush=True)
+        log.write(json.dumps({"step": 0, "val": v}) + "\n")
+    while step < args.steps and (time.time() - start) < args.max_minutes * 60:
+        lr = args.lr * min(1.0, (step + 1) / args.warmup) * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * step / args.steps)))
+        for g in opt.param_groups:
+            g["lr"] = lr
+        tensors, labels = batch(rng, train_seqs)
+        loss = nll(net(*tensors), labels)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
+        opt.step()
+        step += 1
+        if step % 25 == 0:
+            rec = {"step": step, "loss": float(loss), "lr": lr, "minutes": (time.time() - start) / 60}
+            print(json.dumps(rec), flush=True)
+            log.write(json.dumps(rec) + "\n")
+        if step % args.val_every == 0 or step == args.steps:
+            v = validate(net, val_pairs)
+            rec = {"step": step, "val": v}
+            print(json.dumps(rec), flush=True)
+            log.write(json.dumps(rec) + "\n")
+            ck = {"model": net.state_dict(), "opt": opt.state_dict(), "step": step, "best": best}
+            if v["loss"] < best:
+                best = v["loss"]
+                ck["best"] = best
+                torch.save(ck, os.path.join(args.run_dir, "best.pt"))
+            torch.save(ck, last + ".tmp")
+            os.replace(last + ".tmp", last)
+        log.flush()
+    v = validate(net, val_pairs)
+    ck = {"model": net.state_dict(), "opt": opt.state_dict(), "step": step, "best": min(best, v["loss"])}
+    if v["loss"] < best:
+        torch.save(ck, os.path.join(args.run_dir, "best.pt"))
+    torch.save(ck, last)
+    print(json.dumps({"step": step, "final_val": v}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
