@@ -40,7 +40,7 @@ fn eval_refuses_an_unknown_mode_with_exit_2() {
 fn eval_refuses_modes_whose_models_have_not_landed() {
     let Some(data) = shared_data() else { return };
     let seq = data.join("kitti_odom_06_f000-050");
-    for mode in ["epi-ransac", "prior-scorer", "full"] {
+    for mode in ["prior-scorer", "full"] {
         let o = dashpose(&["eval", "--sequence", seq.to_str().unwrap(), "--mode", mode]);
         assert_eq!(o.status.code(), Some(2), "mode {mode}");
         assert!(stderr(&o).contains("not available yet"), "{}", stderr(&o));

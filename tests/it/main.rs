@@ -7,6 +7,7 @@ mod dashboard;
 mod eval;
 mod fuzz;
 mod learned;
+mod matcher;
 mod regressor;
 mod store;
 mod support;
