@@ -145,6 +145,36 @@ impl Blobs {
         })
     }
 
+    /// A temp blob holding the bytes of `src` (a finished resumable upload), without copying
+    /// them: a hard link into `tmp/` (a copy when the file system refuses links). `src` stays
+    /// where it is; dropping the temp blob removes only the link.
+    pub async fn temp_from_file(&self, src: &Path) -> Result<TempBlob> {
+        let path = self.temp_path();
+        let (from, to) = (src.to_owned(), path.clone());
+        let len = tokio::task::spawn_blocking(move || {
+            if std::fs::hard_link(&from, &to).is_err() {
+                std::fs::copy(&from, &to)?;
+            }
+            // A fresh mtime: the orphan sweep judges temp files by age.
+            let file = std::fs::File::options().append(true).open(&to)?;
+            file.set_modified(SystemTime::now())?;
+            Ok::<u64, std::io::Error>(file.metadata()?.len())
+        })
+        .await
+        .map_err(|e| BlobError::Io {
+            action: "link",
+            path: path.clone(),
+            source: std::io::Error::other(e),
+        })?
+        .map_err(io("link", &path))?;
+        Ok(TempBlob {
+            root: self.root.clone(),
+            path,
+            file: None,
+            len,
+        })
+    }
+
     /// Writes `bytes` to `key` atomically (temp file → fsync → rename), from synchronous code
     /// (compute threads storing frames and features).
     pub fn put_sync(&self, key: &BlobKey, bytes: &[u8]) -> Result<()> {

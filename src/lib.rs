@@ -25,6 +25,8 @@ pub mod eval;
 pub mod failpoint;
 /// Two-view geometry: minimal solvers, Sampson distance, RANSAC, pose errors, AUC. nalgebra only.
 pub mod geometry;
+/// Resumable uploads, the byte half: chunk files under `uploads/`, expiry of abandoned sessions.
+pub mod ingest;
 /// Synchronous compute: frame decoding, feature extraction, matching, pair estimation.
 pub mod pipeline;
 /// Task lifecycle on the store: enqueue, claim (lease), heartbeat, complete, retry, reap.
@@ -33,5 +35,8 @@ pub mod queue;
 pub mod store;
 /// `dashpose synth`: deterministic synthetic dashcam sequences with exact ground truth.
 pub mod synth;
+/// Camera telemetry: GPMF/CAMM in MP4, GPX/NMEA side files, alignment to frames, distance
+/// sampling, the gyro/GPS motion prior, GeoJSON. Uses `geometry` only.
+pub mod telemetry;
 /// Bridges async and compute: claim loop, heartbeats, compute threads owning the pipeline.
 pub mod worker;

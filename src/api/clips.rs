@@ -22,11 +22,13 @@ use sha2::{Digest, Sha256};
 
 use super::auth::Caller;
 use super::error::{ApiError, ErrorBody, ErrorCode};
-use super::metadata::{validate_metadata, ClipMetadata};
+use super::metadata::{
+    device_of_metadata, validate_metadata_with, CameraFallback, ClipMetadata, ValidMetadata,
+};
 use super::views::CreatedView;
 use super::AppState;
 use crate::blobs::{BlobKey, Blobs, TempBlob};
-use crate::domain::spec::{ClipSource, SamplingSpec, CLIP_FILE, GROUND_TRUTH_FILE};
+use crate::domain::spec::{CameraSpec, ClipSource, SamplingSpec, CLIP_FILE, GROUND_TRUTH_FILE};
 use crate::domain::ClipId;
 use crate::pipeline::decode::{inspect_archive, sniff_format, ClipFormat};
 use crate::queue::DEFAULT_MAX_ATTEMPTS;
@@ -130,14 +132,14 @@ async fn read_small(mut field: Field<'_>, name: &str, limit: usize) -> Result<Ve
     Ok(out)
 }
 
-/// What the form carried.
+/// What the form carried (or what a committed resumable upload assembled).
 #[derive(Default)]
-struct Parts {
+pub(super) struct Parts {
     /// `video` or `frames`, and the file.
-    clip: Option<(&'static str, TempBlob)>,
-    clip_sha256: [u8; 32],
-    metadata: Option<Vec<u8>>,
-    ground_truth: Option<Vec<u8>>,
+    pub(super) clip: Option<(&'static str, TempBlob)>,
+    pub(super) clip_sha256: [u8; 32],
+    pub(super) metadata: Option<Vec<u8>>,
+    pub(super) ground_truth: Option<Vec<u8>>,
 }
 
 async fn read_parts(mut multipart: Multipart, blobs: &Blobs) -> Result<Parts, ApiError> {
@@ -214,6 +216,61 @@ pub async fn create_clip(
         )
     })?;
     let parts = read_parts(multipart, &state.blobs).await?;
+    let created = accept_clip(&state, &caller, parts, idempotency_key).await?;
+    created_response(&created)
+}
+
+/// `202` with the created (or idempotently found) clip and job, `Location` = the job.
+pub(super) fn created_response(created: &CreatedView) -> Result<Response, ApiError> {
+    let location =
+        HeaderValue::from_str(&format!("/jobs/{}", created.job_id)).map_err(ApiError::internal)?;
+    let body = CreatedView {
+        clip_id: created.clip_id,
+        job_id: created.job_id,
+    };
+    Ok((
+        StatusCode::ACCEPTED,
+        [(header::LOCATION, location)],
+        Json(body),
+    )
+        .into_response())
+}
+
+/// The metadata part validated, with the named device's camera profile as the fallback for
+/// missing intrinsics (looked up in the caller's fleet).
+pub(super) async fn resolve_metadata(
+    state: &AppState,
+    caller: &Caller,
+    metadata: &[u8],
+    source: ClipSource,
+) -> Result<ValidMetadata, ApiError> {
+    let device = device_of_metadata(metadata)?;
+    let profile = match &device {
+        None => None,
+        Some(d) => state
+            .store
+            .get_device_camera(&caller.scope, d)
+            .await?
+            .map(|p| serde_json::from_value::<CameraSpec>(p.camera))
+            .transpose()
+            .map_err(ApiError::internal)?,
+    };
+    let fallback = match &device {
+        None => CameraFallback::None,
+        Some(d) => CameraFallback::Device(d, profile),
+    };
+    validate_metadata_with(metadata, source, fallback)
+}
+
+/// The half of an upload after its bytes are on disk, shared by `POST /clips` and the commit of a
+/// resumable upload (`super::uploads`): validate every part, persist the files, create the clip,
+/// its job and the prepare task in one transaction, answer `202` with the job's `Location`.
+pub(super) async fn accept_clip(
+    state: &AppState,
+    caller: &Caller,
+    parts: Parts,
+    idempotency_key: Option<String>,
+) -> Result<CreatedView, ApiError> {
     let request_sha256 = request_fingerprint(&parts);
     let metadata = parts
         .metadata
@@ -249,7 +306,7 @@ pub async fn create_clip(
             ))
         }
     };
-    let mut valid = validate_metadata(&metadata, source)?;
+    let mut valid = resolve_metadata(state, caller, &metadata, source).await?;
     let ground_truth_poses = match &parts.ground_truth {
         None => None,
         Some(bytes) => {
@@ -343,16 +400,8 @@ pub async fn create_clip(
             blob.keep();
         });
     }
-    let job_id = created.job.id;
-    let body = CreatedView {
+    Ok(CreatedView {
         clip_id: created.clip.id.as_uuid(),
-        job_id: job_id.as_uuid(),
-    };
-    let location = HeaderValue::from_str(&format!("/jobs/{job_id}")).map_err(ApiError::internal)?;
-    Ok((
-        StatusCode::ACCEPTED,
-        [(header::LOCATION, location)],
-        Json(body),
-    )
-        .into_response())
+        job_id: created.job.id.as_uuid(),
+    })
 }

@@ -39,6 +39,10 @@ pub enum ErrorCode {
     RequestTimeout,
     /// The database is busy or unreachable; retrying later may succeed.
     Unavailable,
+    /// Uploaded bytes do not match the SHA-256 (or size) declared for them.
+    ChecksumMismatch,
+    /// The resumable upload session expired; its bytes were removed.
+    Gone,
     Internal,
 }
 
@@ -58,6 +62,8 @@ impl ErrorCode {
             ErrorCode::TooManyRequests => StatusCode::TOO_MANY_REQUESTS,
             ErrorCode::RequestTimeout => StatusCode::REQUEST_TIMEOUT,
             ErrorCode::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
+            ErrorCode::ChecksumMismatch => StatusCode::UNPROCESSABLE_ENTITY,
+            ErrorCode::Gone => StatusCode::GONE,
             ErrorCode::Internal => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }

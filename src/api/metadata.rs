@@ -63,12 +63,16 @@ pub enum PairsInput {
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ClipMetadata {
-    /// Required.
+    /// Required unless `device_id` names a device with a camera profile
+    /// (`PUT /devices/{id}/camera`); given, it wins over the profile.
     pub intrinsics: Option<IntrinsicsInput>,
     pub sampling: Option<SamplingInput>,
     /// Default: consecutive frames (`{min_gap: 1, max_gap: 1, stride: 1}`).
     pub pairs: Option<PairsInput>,
     pub vehicle_id: Option<String>,
+    /// The recording unit (dashcam); its camera profile supplies the intrinsics when the
+    /// upload gives none.
+    pub device_id: Option<String>,
     /// RFC 3339, e.g. `2026-12-13T10:00:00Z`.
     pub captured_at: Option<String>,
 }
@@ -103,9 +107,40 @@ fn finite(field: &str, v: Option<f64>) -> Result<f64, ApiError> {
     }
 }
 
-fn camera_from_input(k: Option<IntrinsicsInput>) -> Result<CameraSpec, ApiError> {
+/// Where the intrinsics of an upload may come from besides the metadata itself.
+#[derive(Debug, Clone, Copy)]
+pub enum CameraFallback<'a> {
+    /// No device named.
+    None,
+    /// A device was named; its profile, if it has one.
+    Device(&'a str, Option<CameraSpec>),
+}
+
+fn camera_from_upload(
+    k: Option<IntrinsicsInput>,
+    fallback: CameraFallback<'_>,
+) -> Result<CameraSpec, ApiError> {
     let field = "metadata.intrinsics";
-    let k = k.ok_or_else(|| ApiError::missing(field, "{fx, fy, cx, cy} or {hfov_deg}"))?;
+    match (k, fallback) {
+        (Some(k), _) => camera_from_input(k, field),
+        (None, CameraFallback::Device(_, Some(profile))) => Ok(profile),
+        (None, CameraFallback::Device(device, None)) => Err(ApiError::missing(
+            field,
+            format!(
+                "device `{device}` has no camera profile (set one with PUT /devices/{device}/camera), \
+                 so give {{fx, fy, cx, cy}} or {{hfov_deg}}"
+            ),
+        )),
+        (None, CameraFallback::None) => Err(ApiError::missing(
+            field,
+            "give {fx, fy, cx, cy} or {hfov_deg}, or a metadata.device_id whose camera profile \
+             is set (PUT /devices/{id}/camera)",
+        )),
+    }
+}
+
+/// Validates intrinsics given as `field` (`metadata.intrinsics`, `camera`).
+pub fn camera_from_input(k: IntrinsicsInput, field: &str) -> Result<CameraSpec, ApiError> {
     let any_pinhole = k.fx.is_some() || k.fy.is_some() || k.cx.is_some() || k.cy.is_some();
     match (k.hfov_deg, any_pinhole) {
         (Some(_), true) => Err(ApiError::invalid(
@@ -114,14 +149,14 @@ fn camera_from_input(k: Option<IntrinsicsInput>) -> Result<CameraSpec, ApiError>
         )),
         (Some(h), false) if h.is_finite() && h > 0.0 && h < 180.0 => Ok(CameraSpec::HfovDeg(h)),
         (Some(h), false) => Err(ApiError::invalid(
-            "metadata.intrinsics.hfov_deg",
+            &format!("{field}.hfov_deg"),
             format!("must be in (0, 180) degrees (got {h})"),
         )),
         (None, _) => {
-            let fx = positive("metadata.intrinsics.fx", k.fx)?;
-            let fy = positive("metadata.intrinsics.fy", k.fy)?;
-            let cx = finite("metadata.intrinsics.cx", k.cx)?;
-            let cy = finite("metadata.intrinsics.cy", k.cy)?;
+            let fx = positive(&format!("{field}.fx"), k.fx)?;
+            let fy = positive(&format!("{field}.fy"), k.fy)?;
+            let cx = finite(&format!("{field}.cx"), k.cx)?;
+            let cy = finite(&format!("{field}.cy"), k.cy)?;
             Ok(CameraSpec::Pinhole(Intrinsics::new(fx, fy, cx, cy)))
         }
     }
@@ -202,8 +237,51 @@ fn pairs_from_input(p: Option<PairsInput>) -> Result<PairPlan, ApiError> {
     }
 }
 
-/// Parses and validates the metadata JSON for a clip uploaded as `source`.
+/// Parses and validates the metadata JSON for a clip uploaded as `source`, intrinsics required.
 pub fn validate_metadata(bytes: &[u8], source: ClipSource) -> Result<ValidMetadata, ApiError> {
+    validate_metadata_with(bytes, source, CameraFallback::None)
+}
+
+/// The `device_id` the metadata names, validated (`None` when absent or not JSON: the full
+/// validation reports that).
+pub fn device_of_metadata(bytes: &[u8]) -> Result<Option<String>, ApiError> {
+    #[derive(Deserialize)]
+    struct DeviceOnly {
+        device_id: Option<serde_json::Value>,
+    }
+    let Ok(DeviceOnly { device_id }) = serde_json::from_slice::<DeviceOnly>(bytes) else {
+        return Ok(None);
+    };
+    match device_id {
+        None | Some(serde_json::Value::Null) => Ok(None),
+        Some(serde_json::Value::String(d)) => valid_device_id("metadata.device_id", &d).map(Some),
+        Some(_) => Err(ApiError::invalid("metadata.device_id", "must be a string")),
+    }
+}
+
+/// A device id as it may appear in a path: 1..=[`MAX_VEHICLE_ID_LEN`] of `[A-Za-z0-9._:-]`.
+pub fn valid_device_id(field: &str, id: &str) -> Result<String, ApiError> {
+    let ok = !id.is_empty()
+        && id.len() <= MAX_VEHICLE_ID_LEN
+        && id
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | ':' | '-'));
+    if ok {
+        Ok(id.to_owned())
+    } else {
+        Err(ApiError::invalid(
+            field,
+            format!("must be 1..={MAX_VEHICLE_ID_LEN} characters of A-Z a-z 0-9 . _ : -"),
+        ))
+    }
+}
+
+/// [`validate_metadata`] with a device profile to fall back on for the intrinsics.
+pub fn validate_metadata_with(
+    bytes: &[u8],
+    source: ClipSource,
+    fallback: CameraFallback<'_>,
+) -> Result<ValidMetadata, ApiError> {
     let de = &mut serde_json::Deserializer::from_slice(bytes);
     let raw: ClipMetadata = serde_path_to_error::deserialize(de).map_err(|err| {
         let path = err.path().to_string();
@@ -214,7 +292,7 @@ pub fn validate_metadata(bytes: &[u8], source: ClipSource) -> Result<ValidMetada
         };
         ApiError::invalid(&field, err.into_inner())
     })?;
-    let camera = camera_from_input(raw.intrinsics)?;
+    let camera = camera_from_upload(raw.intrinsics, fallback)?;
     let sampling = sampling_from_input(raw.sampling)?;
     if matches!(sampling, SamplingSpec::Fps(_)) && source != ClipSource::Video {
         return Err(ApiError::invalid(

@@ -8,19 +8,21 @@
 pub mod auth;
 pub mod cache;
 pub mod clips;
+pub mod devices;
 pub mod error;
 pub mod jobs;
 pub mod limits;
 pub mod metadata;
 pub mod ops;
 pub mod time;
+pub mod uploads;
 pub mod views;
 
 use std::future::Future;
 use std::sync::Arc;
 
 use axum::extract::DefaultBodyLimit;
-use axum::routing::{get, post};
+use axum::routing::{get, post, put};
 use axum::Router;
 use utoipa::OpenApi;
 
@@ -82,10 +84,14 @@ impl AppState {
         clips::create_clip, jobs::get_clip, jobs::list_jobs, jobs::get_job, jobs::get_job_poses,
         jobs::get_job_matches, jobs::get_job_metrics, jobs::get_job_events, jobs::cancel_job,
         jobs::retry_job, crate::dashboard::get_pair_matches_png, ops::healthz, ops::readyz, ops::metrics,
+        uploads::create_upload, uploads::get_upload, uploads::put_chunk, uploads::commit_upload,
+        devices::put_device_camera, devices::get_device_camera,
     ),
     components(schemas(error::ErrorCode, metadata::ClipMetadata)),
     tags(
         (name = "clips", description = "uploads"),
+        (name = "uploads", description = "resumable uploads: create, send chunks at offsets, resume, commit"),
+        (name = "devices", description = "camera profiles of recording devices"),
         (name = "jobs", description = "processing runs: status, progress, control"),
         (name = "results", description = "poses, trajectories, matches, metrics"),
         (name = "ops", description = "health and monitoring"),
@@ -111,17 +117,33 @@ pub fn openapi_json() -> String {
 /// [`auth::Caller`] need a key, the operational ones (health, readiness, metrics, docs) do not.
 pub fn router(state: AppState) -> Router {
     let upload_limit = usize::try_from(state.max_upload_bytes).unwrap_or(usize::MAX);
-    let upload = Router::new().route(
-        "/clips",
-        post(clips::create_clip)
-            .layer(DefaultBodyLimit::max(upload_limit))
-            .layer(axum::middleware::from_fn_with_state(
-                state.limits.upload_timeout,
-                limits::timeout_after,
-            )),
-    );
+    let upload_timeout =
+        || axum::middleware::from_fn_with_state(state.limits.upload_timeout, limits::timeout_after);
+    let upload = Router::new()
+        .route(
+            "/clips",
+            post(clips::create_clip)
+                .layer(DefaultBodyLimit::max(upload_limit))
+                .layer(upload_timeout()),
+        )
+        // Chunks stream to disk and are bounded by the session's declared size; commit hashes
+        // the whole clip, so both get the upload timeout.
+        .route(
+            "/uploads/{id}",
+            put(uploads::put_chunk).layer(upload_timeout()),
+        )
+        .route(
+            "/uploads/{id}/commit",
+            post(uploads::commit_upload).layer(upload_timeout()),
+        );
     Router::new()
         .route("/clips/{id}", get(jobs::get_clip))
+        .route("/uploads", post(uploads::create_upload))
+        .route("/uploads/{id}", get(uploads::get_upload))
+        .route(
+            "/devices/{id}/camera",
+            get(devices::get_device_camera).put(devices::put_device_camera),
+        )
         .route("/jobs", get(jobs::list_jobs))
         .route("/jobs/{id}", get(jobs::get_job))
         .route("/jobs/{id}/poses", get(jobs::get_job_poses))

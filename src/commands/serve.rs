@@ -102,6 +102,21 @@ pub(super) async fn sweep_orphans(store: &Store, blobs: &Blobs, min_age: std::ti
     }
 }
 
+/// Every [`crate::ingest::EXPIRY_SWEEP_EVERY`]: expires abandoned resumable uploads (removing
+/// their bytes) and sends due webhook deliveries. Failures are logged, never fatal.
+async fn ingest_housekeeping(store: Store, blobs: Blobs) {
+    let chunks = crate::ingest::ChunkStore::of(&blobs);
+    let mut tick = tokio::time::interval(crate::ingest::EXPIRY_SWEEP_EVERY);
+    loop {
+        tick.tick().await;
+        match crate::ingest::expire_uploads(&store, &chunks).await {
+            Ok(0) => {}
+            Ok(n) => tracing::info!(expired = n, "expired abandoned uploads"),
+            Err(error) => tracing::warn!(%error, "upload expiry failed"),
+        }
+    }
+}
+
 /// Worker settings → pool config.
 pub(super) fn worker_config(worker: &WorkerSettings, name: &str) -> WorkerConfig {
     WorkerConfig {
@@ -139,6 +154,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             worker_config(&settings.worker, "dashpose-serve"),
             pipeline_factory(PipelineConfig::service()),
         )?;
+        let housekeeping = tokio::spawn(ingest_housekeeping(store.clone(), blobs.clone()));
         let state = AppState::new(
             store,
             blobs,
@@ -153,6 +169,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         api::serve(listener, state, shutdown.clone().cancelled_owned()).await?;
         // The API has stopped taking requests; let the workers wind down their leases.
         pool.shutdown().await;
+        housekeeping.abort();
         tracing::info!("stopped");
         Ok(ExitCode::SUCCESS)
     })

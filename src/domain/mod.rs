@@ -86,6 +86,17 @@ id_newtype!(
     "key id"
 );
 
+id_newtype!(
+    /// Identifies a resumable upload session (also names its bytes under `uploads/`).
+    UploadId,
+    "upload id"
+);
+id_newtype!(
+    /// Identifies a registered webhook.
+    WebhookId,
+    "webhook id"
+);
+
 /// UTC instant as milliseconds since the unix epoch.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(transparent)]

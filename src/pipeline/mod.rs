@@ -34,7 +34,7 @@ pub use features::{FeatureExtractor, Features, Keypoint, PriorMap};
 pub use matching::{Match, MatchOptions};
 pub use timings::StageTimings;
 
-use crate::geometry::{Intrinsics, RansacOptions};
+use crate::geometry::{Intrinsics, RansacOptions, RelativePose};
 
 /// Errors of the compute pipeline. `is_retryable` tells the queue whether another attempt may help.
 #[derive(Debug, thiserror::Error)]
@@ -295,27 +295,40 @@ impl Pipeline {
         k_a: &Intrinsics,
         k_b: &Intrinsics,
     ) -> PairEstimate {
+        self.estimate_pair_with(a, b, k_a, k_b, |regressed| regressed)
+    }
+
+    /// [`Pipeline::estimate_pair`] with a prior from outside the images (camera telemetry):
+    /// `combine` gets the regressor's prior (when it ran) and returns the prior the matcher and
+    /// the regressor mode use; `out.prior` is what it returned.
+    pub fn estimate_pair_with(
+        &mut self,
+        a: &Features,
+        b: &Features,
+        k_a: &Intrinsics,
+        k_b: &Intrinsics,
+        combine: impl FnOnce(Option<RelativePose>) -> Option<RelativePose>,
+    ) -> PairEstimate {
         let mut timings = StageTimings::default();
-        let prior = self
+        let regressed = self
             .prior
             .as_mut()
             .map(|p| timings.time("regressor", || p.regress(a, b, k_a, k_b)));
-        let prior_pose = match &prior {
-            Some(Ok(pose)) => Some(*pose),
-            _ => None,
+        let (regressed, regress_error) = match regressed {
+            Some(Ok(pose)) => (Some(pose), None),
+            Some(Err(err)) => (None, Some(err)),
+            None => (None, None),
         };
+        let prior_pose = combine(regressed);
         let mut out = match self.config.mode {
             Mode::Regressor => PairEstimate::default(),
             _ => estimate::estimate_pair(&self.config, a, b, k_a, k_b, prior_pose.as_ref()),
         };
-        match prior {
-            Some(Ok(pose)) => out.prior = Some(pose),
-            Some(Err(err)) if self.config.mode == Mode::Regressor => {
-                out.failure = Some(format!("motion prior: {err}"))
-            }
-            _ => {}
-        }
+        out.prior = prior_pose;
         if self.config.mode == Mode::Regressor {
+            if let (None, Some(err)) = (prior_pose, regress_error) {
+                out.failure = Some(format!("motion prior: {err}"));
+            }
             out.pose = out.prior;
         }
         timings.merge(&out.timings);

@@ -24,9 +24,15 @@
 //! Time comes from the [`Clock`] given at connect (the system clock in production, a manual one in
 //! tests); hosts sharing one Postgres must keep their clocks within a small fraction of the lease.
 
+mod ingest;
 mod postgres;
 mod shared;
 mod sqlite;
+
+pub use ingest::{
+    AttemptOutcome, Delivery, DeliveryState, DeviceCamera, NewUpload, UploadEnd, UploadPart,
+    UploadSession, UploadState, Webhook,
+};
 
 use std::sync::atomic::{AtomicI64, Ordering};
 use std::sync::Arc;

@@ -9,6 +9,7 @@ use sqlx::postgres::{PgConnectOptions, PgListener, PgPoolOptions};
 use sqlx::PgPool;
 use tokio::sync::Notify;
 
+use super::ingest::ingest_sql;
 use super::shared::{shared_sql, task_columns};
 use super::{StoreError, ACQUIRE_TIMEOUT};
 
@@ -128,3 +129,4 @@ impl PostgresBackend {
 }
 
 shared_sql!(PostgresBackend, sqlx::Postgres);
+ingest_sql!(PostgresBackend);

@@ -177,6 +177,11 @@ fn corrupt(what: &'static str, detail: impl std::fmt::Display) -> StoreError {
     }
 }
 
+/// A stored enum value that is none of the known ones.
+pub(super) fn corrupt_value(what: &'static str, value: &str) -> StoreError {
+    corrupt(what, format!("unknown value `{value}`"))
+}
+
 fn u32_from(what: &'static str, value: i64) -> Result<u32> {
     u32::try_from(value).map_err(|_| corrupt(what, format!("{value} is out of range")))
 }

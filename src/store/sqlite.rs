@@ -9,6 +9,7 @@ use std::str::FromStr;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 use sqlx::SqlitePool;
 
+use super::ingest::ingest_sql;
 use super::shared::{shared_sql, task_columns};
 use super::{StoreError, ACQUIRE_TIMEOUT, SQLITE_BUSY_TIMEOUT};
 
@@ -93,3 +94,4 @@ impl SqliteBackend {
 }
 
 shared_sql!(SqliteBackend, sqlx::Sqlite);
+ingest_sql!(SqliteBackend);

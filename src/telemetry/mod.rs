@@ -1,0 +1,576 @@
+//! Camera telemetry: GPS and IMU samples read from the clip itself (GoPro GPMF in a `gpmd`
+//! track, Google CAMM in a `camm` track) or from side files (GPX, NMEA), aligned to frames,
+//! turned into distance-based sampling with stationary flags, a motion prior per frame pair
+//! (`prior.rs`) and a GeoJSON track. Synchronous and IO-light (one file read); depends on
+//! `geometry` only, so the worker and the API both use it.
+//!
+//! ```text
+//! clip.mp4 ─ mp4.rs (moov → tracks → samples) ─┬─ gpmf.rs (gpmd) ─┐
+//!                                              └─ camm (below) ───┼─► Telemetry {gps, accel, gyro}
+//! track.gpx / log.nmea ─ sidecar.rs ─────────────────────────────┘        │
+//!      frame times ─► align_to_frames ─► FrameTelemetry per frame (GPS fix, gyro ΔR, distance)
+//!                        ├─► sample_by_distance + stationary stretches
+//!                        ├─► prior.rs: gyro ΔR + GPS distance → coarse (R, t), metric scale
+//!                        └─► geojson_track
+//! ```
+//!
+//! Never fatal: [`read_clip_telemetry`] answers a [`TelemetryReport`] whose `telemetry` is `None`
+//! and whose `warnings` say why when a file has none, an unknown kind, or a broken one.
+
+pub mod gpmf;
+pub mod mp4;
+pub mod prior;
+pub mod sidecar;
+
+use std::path::Path;
+
+use nalgebra::{UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// Below this GPS speed a frame is stationary, m/s (walking pace is ~1.4 m/s; GPS speed noise of
+/// a parked receiver is ~0.1–0.3 m/s).
+pub const STATIONARY_SPEED_MPS: f64 = 0.5;
+/// Shortest stationary stretch reported, seconds (a rolling stop at a junction is not one).
+pub const MIN_STATIONARY_S: f64 = 2.0;
+/// Mean Earth radius, metres (spherical model: metre-level error over a clip's extent).
+pub const EARTH_RADIUS_M: f64 = 6_371_008.8;
+/// GPS fixes worse than this (GPMF fix < 2, i.e. none) are not used for distance or scale.
+pub const MIN_FIX: u8 = 2;
+
+#[derive(Debug, thiserror::Error)]
+pub enum TelemetryError {
+    #[error("reading telemetry: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("not an MP4/MOV file")]
+    NotMp4,
+    #[error("broken telemetry: {what}")]
+    Malformed { what: String },
+}
+
+/// Where samples came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TelemetrySource {
+    Gpmf,
+    Camm,
+    Gpx,
+    Nmea,
+}
+
+/// One GPS fix. `t` is seconds from the clip's start.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GpsSample {
+    pub t: f64,
+    pub lat: f64,
+    pub lon: f64,
+    /// Metres (WGS84 ellipsoid for GPMF); NaN when unknown.
+    pub alt: f64,
+    /// Ground speed, m/s; NaN when unknown.
+    pub speed: f64,
+    /// 0 none, 2 = 2D, 3 = 3D (GPMF GPSF); `None` when the source does not say.
+    pub fix: Option<u8>,
+    /// Dilution of precision.
+    pub dop: Option<f64>,
+}
+
+/// One IMU sample in the sensor's axes: accelerometer m/s², gyroscope rad/s.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ImuSample {
+    pub t: f64,
+    pub xyz: [f64; 3],
+}
+
+/// Everything read from one clip or side file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Telemetry {
+    pub source: TelemetrySource,
+    pub gps: Vec<GpsSample>,
+    pub accel: Vec<ImuSample>,
+    pub gyro: Vec<ImuSample>,
+    /// GPMF `ORIN`: the order of the camera axes the IMU values are in (e.g. `ZXY`).
+    pub imu_axes: Option<String>,
+    /// Streams present but not read (MAGN, GRAV, CORI, …).
+    pub ignored_streams: Vec<String>,
+    /// What was broken and skipped.
+    pub warnings: Vec<String>,
+}
+
+impl Telemetry {
+    pub fn new(source: TelemetrySource) -> Self {
+        Self {
+            source,
+            gps: Vec::new(),
+            accel: Vec::new(),
+            gyro: Vec::new(),
+            imu_axes: None,
+            ignored_streams: Vec::new(),
+            warnings: Vec::new(),
+        }
+    }
+
+    /// Speeds a source did not give, from consecutive positions.
+    pub fn fill_missing_speeds(&mut self) {
+        for k in 0..self.gps.len() {
+            if self.gps[k].speed.is_finite() {
+                continue;
+            }
+            let (a, b) = match k {
+                0 if self.gps.len() > 1 => (0, 1),
+                0 => continue,
+                _ => (k - 1, k),
+            };
+            let dt = self.gps[b].t - self.gps[a].t;
+            if dt > 0.0 {
+                self.gps[k].speed = haversine_m(&self.gps[a], &self.gps[b]) / dt;
+            }
+        }
+    }
+
+    /// The same samples `offset_s` later (a side file that started before the clip: negative).
+    pub fn shifted(mut self, offset_s: f64) -> Self {
+        self.gps.iter_mut().for_each(|g| g.t += offset_s);
+        self.accel.iter_mut().for_each(|s| s.t += offset_s);
+        self.gyro.iter_mut().for_each(|s| s.t += offset_s);
+        self
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.gps.is_empty() && self.accel.is_empty() && self.gyro.is_empty()
+    }
+}
+
+/// The outcome of looking for telemetry: samples when usable, and what was wrong otherwise.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TelemetryReport {
+    pub telemetry: Option<Telemetry>,
+    pub warnings: Vec<String>,
+}
+
+/// Great-circle distance between two fixes, metres.
+pub fn haversine_m(a: &GpsSample, b: &GpsSample) -> f64 {
+    let (la, lb) = (a.lat.to_radians(), b.lat.to_radians());
+    let dlat = lb - la;
+    let dlon = (b.lon - a.lon).to_radians();
+    let h = (dlat / 2.0).sin().powi(2) + la.cos() * lb.cos() * (dlon / 2.0).sin().powi(2);
+    2.0 * EARTH_RADIUS_M * h.sqrt().min(1.0).asin()
+}
+
+/// Reads the telemetry tracks of an MP4/MOV clip (GPMF, CAMM). Never fails: no telemetry, an
+/// unknown kind or a broken file is a report without samples and with the reason.
+pub fn read_clip_telemetry(path: &Path) -> TelemetryReport {
+    match read_mp4(path) {
+        Ok(Some(t)) if !t.is_empty() => TelemetryReport {
+            warnings: t.warnings.clone(),
+            telemetry: Some(t),
+        },
+        Ok(Some(t)) => TelemetryReport {
+            telemetry: None,
+            warnings: [
+                t.warnings,
+                vec!["telemetry track without GPS or IMU samples".into()],
+            ]
+            .concat(),
+        },
+        Ok(None) => TelemetryReport {
+            telemetry: None,
+            warnings: vec!["no telemetry track (gpmd or camm)".into()],
+        },
+        Err(e) => TelemetryReport {
+            telemetry: None,
+            warnings: vec![e.to_string()],
+        },
+    }
+}
+
+/// The first GPMF or CAMM track of the file, parsed; `None` when there is neither. Payloads
+/// that fail to parse are skipped with a warning.
+pub fn read_mp4(path: &Path) -> Result<Option<Telemetry>, TelemetryError> {
+    let mut file = std::io::BufReader::new(std::fs::File::open(path)?);
+    let moov = mp4::read_moov(&mut file)?;
+    let tracks = mp4::tracks(&moov)?;
+    let Some(track) = tracks
+        .iter()
+        .find(|t| matches!(&t.format, b"gpmd" | b"camm"))
+    else {
+        return Ok(None);
+    };
+    let source = if &track.format == b"gpmd" {
+        TelemetrySource::Gpmf
+    } else {
+        TelemetrySource::Camm
+    };
+    let mut out = Telemetry::new(source);
+    let mut buffer = Vec::new();
+    for (k, sample) in track.samples.iter().enumerate() {
+        let parsed = mp4::read_sample(&mut file, sample, &mut buffer).and_then(|()| match source {
+            TelemetrySource::Gpmf => {
+                gpmf::parse_payload(&buffer, sample.start_s, sample.duration_s, &mut out)
+            }
+            _ => camm_sample(&buffer, sample.start_s, &mut out),
+        });
+        if let Err(e) = parsed {
+            out.warnings.push(format!(
+                "{} sample {k}: {e}; skipped",
+                mp4::fourcc_str(&track.format)
+            ));
+        }
+    }
+    out.fill_missing_speeds();
+    Ok(Some(out))
+}
+
+/// One CAMM sample (little-endian): u16 reserved, u16 type, then the type's fields. Types read:
+/// 2 gyro (3 f32 rad/s), 3 accelerometer (3 f32 m/s²), 5 minimal GPS (3 f64 lat, lon, alt),
+/// 6 full GPS (f64 time, i32 fix, f64 lat, f64 lon, f32 alt, f32 h/v accuracy, f32 ENU
+/// velocity, f32 speed accuracy). Others (angle axis, exposure, position, magnetometer) are
+/// skipped silently: they are valid CAMM, just not used.
+pub fn camm_sample(bytes: &[u8], t: f64, out: &mut Telemetry) -> Result<(), TelemetryError> {
+    let short = || TelemetryError::Malformed {
+        what: format!("camm sample of {} bytes", bytes.len()),
+    };
+    let f32_at = |at: usize| -> Result<f64, TelemetryError> {
+        let b = bytes.get(at..at + 4).ok_or_else(short)?;
+        Ok(f64::from(f32::from_le_bytes([b[0], b[1], b[2], b[3]])))
+    };
+    let f64_at = |at: usize| -> Result<f64, TelemetryError> {
+        let b = bytes.get(at..at + 8).ok_or_else(short)?;
+        let mut a = [0u8; 8];
+        a.copy_from_slice(b);
+        Ok(f64::from_le_bytes(a))
+    };
+    let kind = bytes
+        .get(2..4)
+        .map(|b| u16::from_le_bytes([b[0], b[1]]))
+        .ok_or_else(short)?;
+    match kind {
+        2 | 3 => {
+            let s = ImuSample {
+                t,
+                xyz: [f32_at(4)?, f32_at(8)?, f32_at(12)?],
+            };
+            if kind == 2 {
+                out.gyro.push(s)
+            } else {
+                out.accel.push(s)
+            }
+        }
+        5 => out.gps.push(GpsSample {
+            t,
+            lat: f64_at(4)?,
+            lon: f64_at(12)?,
+            alt: f64_at(20)?,
+            speed: f64::NAN,
+            fix: None,
+            dop: None,
+        }),
+        6 => {
+            let fix_b = bytes.get(12..16).ok_or_else(short)?;
+            let fix = i32::from_le_bytes([fix_b[0], fix_b[1], fix_b[2], fix_b[3]]);
+            let (ve, vn) = (f32_at(40)?, f32_at(44)?);
+            out.gps.push(GpsSample {
+                t,
+                lat: f64_at(16)?,
+                lon: f64_at(24)?,
+                alt: f32_at(32)?,
+                speed: ve.hypot(vn),
+                fix: Some(u8::try_from(fix.clamp(0, 3)).unwrap_or(0)),
+                dop: None,
+            });
+        }
+        0 | 1 | 4 | 7 => {}
+        other => {
+            return Err(TelemetryError::Malformed {
+                what: format!("camm sample type {other} is not in the CAMM spec"),
+            })
+        }
+    }
+    Ok(())
+}
+
+/// Telemetry of one frame, aligned to its timestamp.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct FrameTelemetry {
+    pub frame: u32,
+    /// Seconds from the clip's start.
+    pub t: f64,
+    /// GPS interpolated linearly to `t` (nearest fix's fix quality and DOP); `None` outside
+    /// the GPS record or when the bracketing fixes are more than [`MAX_GPS_GAP_S`] apart.
+    pub gps: Option<GpsSample>,
+    /// Mean gyroscope reading since the previous frame, rad/s (sensor axes).
+    pub gyro: Option<[f64; 3]>,
+    /// Mean accelerometer reading since the previous frame, m/s².
+    pub accel: Option<[f64; 3]>,
+    /// `R_k_{k-1}` integrated from the gyro (camera axes), quaternion w, x, y, z.
+    pub rotation_from_prev_wxyz: Option<[f64; 4]>,
+    /// Distance travelled since the previous frame (GPS), metres.
+    pub distance_from_prev_m: Option<f64>,
+    /// GPS speed below [`STATIONARY_SPEED_MPS`] within a stretch of at least
+    /// [`MIN_STATIONARY_S`].
+    pub stationary: bool,
+}
+
+/// Widest gap between GPS fixes that is interpolated across, seconds.
+pub const MAX_GPS_GAP_S: f64 = 2.0;
+
+/// How IMU axes map to camera axes (x right, y down, z forward): `camera = matrix · sensor`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImuToCamera(pub nalgebra::Matrix3<f64>);
+
+impl Default for ImuToCamera {
+    fn default() -> Self {
+        Self(nalgebra::Matrix3::identity())
+    }
+}
+
+fn gps_at(gps: &[GpsSample], t: f64) -> Option<GpsSample> {
+    let k = gps.partition_point(|g| g.t <= t);
+    let (a, b) = (gps.get(k.checked_sub(1)?)?, gps.get(k).or(gps.get(k - 1))?);
+    if (b.t - a.t) > MAX_GPS_GAP_S || t - a.t > MAX_GPS_GAP_S {
+        return None;
+    }
+    let w = if b.t > a.t {
+        ((t - a.t) / (b.t - a.t)).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    let lerp = |x: f64, y: f64| x + (y - x) * w;
+    Some(GpsSample {
+        t,
+        lat: lerp(a.lat, b.lat),
+        lon: lerp(a.lon, b.lon),
+        alt: lerp(a.alt, b.alt),
+        speed: lerp(a.speed, b.speed),
+        fix: if w < 0.5 { a.fix } else { b.fix },
+        dop: if w < 0.5 { a.dop } else { b.dop },
+    })
+}
+
+/// Integrates angular velocity over `[t0, t1)` into the point map `R_1_0` (points of the camera
+/// at `t0` into the camera at `t1`). Samples are held piecewise constant (zero-order hold)
+/// between their timestamps; `None` when the gyro record does not cover the interval.
+pub fn integrate_gyro(
+    gyro: &[ImuSample],
+    t0: f64,
+    t1: f64,
+    axes: &ImuToCamera,
+) -> Option<UnitQuaternion<f64>> {
+    if gyro.is_empty() || t1 <= t0 || gyro[0].t > t0 + 0.05 || gyro[gyro.len() - 1].t < t1 - 0.05 {
+        return None;
+    }
+    let start = gyro.partition_point(|s| s.t <= t0).saturating_sub(1);
+    // Orientation of camera(t) in camera(t0): q(t0) = I, dq/dt = q ⊗ ω.
+    let mut q = UnitQuaternion::identity();
+    let mut t = t0;
+    let mut k = start;
+    while t < t1 && k < gyro.len() {
+        let next = gyro.get(k + 1).map_or(t1, |s| s.t.min(t1));
+        let dt = next - t;
+        if dt > 0.0 {
+            let w = axes.0 * Vector3::from(gyro[k].xyz);
+            q *= UnitQuaternion::from_scaled_axis(w * dt);
+            t = next;
+        }
+        k += 1;
+    }
+    // q is R_0_1 as a point map (camera-1 points into camera 0); the pair pose wants R_1_0.
+    Some(q.inverse())
+}
+
+/// Aligns telemetry to frames at `frame_times` (seconds from the clip's start, increasing).
+pub fn align_to_frames(
+    t: &Telemetry,
+    frame_times: &[f64],
+    axes: &ImuToCamera,
+) -> Vec<FrameTelemetry> {
+    let mean = |samples: &[ImuSample], a: f64, b: f64| -> Option<[f64; 3]> {
+        let lo = samples.partition_point(|s| s.t < a);
+        let hi = samples.partition_point(|s| s.t < b);
+        let window = samples.get(lo..hi).filter(|w| !w.is_empty())?;
+        let n = window.len() as f64;
+        let sum = window.iter().fold([0.0; 3], |acc, s| {
+            [acc[0] + s.xyz[0], acc[1] + s.xyz[1], acc[2] + s.xyz[2]]
+        });
+        Some([sum[0] / n, sum[1] / n, sum[2] / n])
+    };
+    let mut out: Vec<FrameTelemetry> = Vec::with_capacity(frame_times.len());
+    for (k, &time) in frame_times.iter().enumerate() {
+        let prev = k.checked_sub(1).map(|p| frame_times[p]);
+        let gps = gps_at(&t.gps, time).filter(|g| g.fix.is_none_or(|f| f >= MIN_FIX));
+        let distance = match (prev.and_then(|_| out[k - 1].gps), gps) {
+            (Some(a), Some(b)) => Some(haversine_m(&a, &b)),
+            _ => None,
+        };
+        let window = prev.unwrap_or(time - 1.0 / 30.0);
+        out.push(FrameTelemetry {
+            frame: k as u32,
+            t: time,
+            gps,
+            gyro: mean(&t.gyro, window, time),
+            accel: mean(&t.accel, window, time),
+            rotation_from_prev_wxyz: prev
+                .and_then(|p| integrate_gyro(&t.gyro, p, time, axes))
+                .map(|q| [q.w, q.i, q.j, q.k]),
+            distance_from_prev_m: distance,
+            stationary: false,
+        });
+    }
+    flag_stationary(&mut out);
+    out
+}
+
+/// Marks stretches of at least [`MIN_STATIONARY_S`] below [`STATIONARY_SPEED_MPS`].
+fn flag_stationary(frames: &mut [FrameTelemetry]) {
+    let slow = |f: &FrameTelemetry| {
+        f.gps
+            .is_some_and(|g| g.speed.is_finite() && g.speed < STATIONARY_SPEED_MPS)
+    };
+    let mut k = 0;
+    while k < frames.len() {
+        if !slow(&frames[k]) {
+            k += 1;
+            continue;
+        }
+        let start = k;
+        while k < frames.len() && slow(&frames[k]) {
+            k += 1;
+        }
+        if frames[k - 1].t - frames[start].t >= MIN_STATIONARY_S {
+            frames[start..k]
+                .iter_mut()
+                .for_each(|f| f.stationary = true);
+        }
+    }
+}
+
+/// Frames to keep when sampling every `spacing_m` metres of GPS distance: the first frame, then
+/// each frame at which the distance since the last kept frame reaches the spacing. Stationary
+/// frames are never kept (they add no distance) but stay flagged in the aligned telemetry.
+/// Frames without GPS distance fall back to time: one kept every `fallback_every` frames.
+pub fn sample_by_distance(
+    frames: &[FrameTelemetry],
+    spacing_m: f64,
+    fallback_every: u32,
+) -> Vec<u32> {
+    let mut kept = Vec::new();
+    let mut since = 0.0;
+    let mut frames_since = 0u32;
+    for f in frames {
+        frames_since += 1;
+        if kept.is_empty() {
+            kept.push(f.frame);
+            frames_since = 0;
+            continue;
+        }
+        if f.stationary {
+            continue;
+        }
+        match f.distance_from_prev_m {
+            Some(d) => {
+                since += d;
+                if since >= spacing_m {
+                    kept.push(f.frame);
+                    since = 0.0;
+                    frames_since = 0;
+                }
+            }
+            None if frames_since >= fallback_every.max(1) => {
+                kept.push(f.frame);
+                since = 0.0;
+                frames_since = 0;
+            }
+            None => {}
+        }
+    }
+    kept
+}
+
+/// Stationary stretches as `[first, last]` frame ranges.
+pub fn stationary_stretches(frames: &[FrameTelemetry]) -> Vec<[u32; 2]> {
+    let mut out: Vec<[u32; 2]> = Vec::new();
+    for f in frames.iter().filter(|f| f.stationary) {
+        match out.last_mut() {
+            Some(last) if last[1] + 1 == f.frame => last[1] = f.frame,
+            _ => out.push([f.frame, f.frame]),
+        }
+    }
+    out
+}
+
+/// East/north metres of `g` from `origin` (equirectangular: sub-metre over a few km).
+pub fn east_north_m(origin: &GpsSample, g: &GpsSample) -> [f64; 2] {
+    let lat0 = origin.lat.to_radians();
+    [
+        (g.lon - origin.lon).to_radians() * lat0.cos() * EARTH_RADIUS_M,
+        (g.lat - origin.lat).to_radians() * EARTH_RADIUS_M,
+    ]
+}
+
+/// Inverse of [`east_north_m`].
+pub fn lon_lat_from_east_north(origin: &GpsSample, en: [f64; 2]) -> [f64; 2] {
+    let lat0 = origin.lat.to_radians();
+    [
+        origin.lon + (en[0] / (EARTH_RADIUS_M * lat0.cos())).to_degrees(),
+        origin.lat + (en[1] / EARTH_RADIUS_M).to_degrees(),
+    ]
+}
+
+/// Blob name of a job's aligned telemetry (`jobs/{job}/telemetry.json`).
+pub const TELEMETRY_FILE: &str = "telemetry.json";
+
+/// What the prepare task stores for a job: sample counts, what was wrong, and the telemetry of
+/// every sampled frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClipTelemetry {
+    pub source: Option<TelemetrySource>,
+    pub gps_samples: usize,
+    pub accel_samples: usize,
+    pub gyro_samples: usize,
+    pub warnings: Vec<String>,
+    pub ignored_streams: Vec<String>,
+    pub frames: Vec<FrameTelemetry>,
+    /// `[first, last]` sampled frames of each stationary stretch.
+    pub stationary: Vec<[u32; 2]>,
+}
+
+impl ClipTelemetry {
+    /// Whether any frame has a gyro increment or a GPS fix (else the record is only a report).
+    pub fn is_usable(&self) -> bool {
+        self.frames
+            .iter()
+            .any(|f| f.gps.is_some() || f.rotation_from_prev_wxyz.is_some())
+    }
+}
+
+/// Presentation times of the video track's frames, seconds (constant-rate clips: the k-th
+/// sample's start); `None` without a readable video track.
+pub fn video_frame_times(path: &Path) -> Option<Vec<f64>> {
+    let mut file = std::io::BufReader::new(std::fs::File::open(path).ok()?);
+    let moov = mp4::read_moov(&mut file).ok()?;
+    let tracks = mp4::tracks(&moov).ok()?;
+    let video = tracks.iter().find(|t| &t.handler == b"vide")?;
+    Some(video.samples.iter().map(|s| s.start_s).collect())
+}
+
+/// Reads, aligns and summarises a video clip's telemetry for frames at `frame_times`.
+pub fn clip_telemetry(path: &Path, frame_times: &[f64]) -> ClipTelemetry {
+    let report = read_clip_telemetry(path);
+    let (source, counts, ignored, frames) = match &report.telemetry {
+        Some(t) => (
+            Some(t.source),
+            (t.gps.len(), t.accel.len(), t.gyro.len()),
+            t.ignored_streams.clone(),
+            align_to_frames(t, frame_times, &ImuToCamera::default()),
+        ),
+        None => (None, (0, 0, 0), Vec::new(), Vec::new()),
+    };
+    ClipTelemetry {
+        source,
+        gps_samples: counts.0,
+        accel_samples: counts.1,
+        gyro_samples: counts.2,
+        warnings: report.warnings,
+        ignored_streams: ignored,
+        stationary: stationary_stretches(&frames),
+        frames,
+    }
+}

@@ -1,0 +1,562 @@
+//! Fleet ingestion over HTTP: resumable uploads (cut at random offsets and resumed, corrupted
+//! chunks and clips refused, abandoned sessions expired with their bytes) and device camera
+//! profiles, driven through `router(state)` on SQLite always and on Postgres when
+//! `DASHPOSE_TEST_POSTGRES_URL` is set. Clips are frame zips made here, so the byte-identity
+//! checks compare against known bytes.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::body::{Body, Bytes};
+use axum::http::{Request, StatusCode};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde_json::{json, Value};
+use sha2::{Digest, Sha256};
+use tower::ServiceExt;
+
+use dashpose::api::{self, AppState};
+use dashpose::blobs::{BlobKey, Blobs};
+use dashpose::domain::spec::{CameraSpec, ClipSpec, CLIP_FILE};
+use dashpose::domain::{ClipId, Scope, UploadId};
+use dashpose::ingest::ChunkStore;
+use dashpose::store::{ManualClock, Store, StoreOptions};
+
+use crate::support::{api_token, bearer, multipart, zip_of};
+
+/// A migrated store (with `clock`), blobs and API state; one per backend.
+async fn setup(
+    url: &str,
+    dir: &std::path::Path,
+    clock: Arc<ManualClock>,
+) -> (Store, Blobs, AppState) {
+    let store = Store::connect(
+        url,
+        StoreOptions {
+            clock,
+            ..StoreOptions::default()
+        },
+    )
+    .await
+    .expect("connect");
+    store.migrate().await.expect("migrate");
+    let blobs = Blobs::open(dir.join("data")).expect("blobs");
+    let state = AppState::new(
+        store.clone(),
+        blobs.clone(),
+        64 << 20,
+        dashpose::pipeline::decode::DecodeLimits::default(),
+    );
+    (store, blobs, state)
+}
+
+/// The databases to run on: SQLite in `dir`, and Postgres when configured.
+async fn urls(dir: &std::path::Path, prefix: &str) -> Vec<String> {
+    let mut urls = vec![format!("sqlite://{}", dir.join("ingest.db").display())];
+    if let Some(pg) = crate::support::postgres_schema_url(prefix).await {
+        urls.push(pg);
+    }
+    urls
+}
+
+fn clock() -> Arc<ManualClock> {
+    Arc::new(ManualClock::new(dashpose::domain::UnixMillis::now()))
+}
+
+/// A valid frames zip of `frames` PNGs with noisy content (so it does not compress to nothing).
+fn clip_zip(frames: u32, seed: u64) -> Vec<u8> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let entries: Vec<(String, Vec<u8>)> = (0..frames)
+        .map(|k| {
+            let img = image::GrayImage::from_fn(96, 64, |_, _| image::Luma([rng.gen::<u8>()]));
+            let mut out = std::io::Cursor::new(Vec::new());
+            img.write_to(&mut out, image::ImageFormat::Png)
+                .expect("png");
+            (format!("{k:06}.png"), out.into_inner())
+        })
+        .collect();
+    zip_of(&entries)
+}
+
+fn sha_hex(bytes: &[u8]) -> String {
+    dashpose::domain::tenancy::hex(&Sha256::digest(bytes))
+}
+
+struct Client {
+    state: AppState,
+    token: String,
+}
+
+impl Client {
+    async fn send(
+        &self,
+        request: axum::http::request::Builder,
+        body: Body,
+    ) -> (StatusCode, axum::http::HeaderMap, Value) {
+        let request = request
+            .header("authorization", bearer(&self.token))
+            .body(body)
+            .expect("request");
+        let response = api::router(self.state.clone())
+            .oneshot(request)
+            .await
+            .expect("router");
+        let status = response.status();
+        let headers = response.headers().clone();
+        let bytes = axum::body::to_bytes(response.into_body(), usize::MAX)
+            .await
+            .expect("body");
+        let value = serde_json::from_slice(&bytes).unwrap_or(Value::Null);
+        (status, headers, value)
+    }
+
+    async fn json(&self, method: &str, uri: &str, body: Value) -> (StatusCode, Value) {
+        let (status, _, value) = self
+            .send(
+                Request::builder()
+                    .method(method)
+                    .uri(uri)
+                    .header("content-type", "application/json"),
+                Body::from(body.to_string()),
+            )
+            .await;
+        (status, value)
+    }
+
+    async fn create(&self, bytes: &[u8], metadata: Value) -> (StatusCode, Value) {
+        self.json(
+            "POST",
+            "/uploads",
+            json!({"size": bytes.len(), "sha256": sha_hex(bytes), "part": "frames",
+                   "metadata": metadata}),
+        )
+        .await
+    }
+
+    /// PUT of `chunk` at `offset`; with `cut`, the body fails after the chunk (a dropped link).
+    async fn put(
+        &self,
+        id: &str,
+        offset: usize,
+        chunk: &[u8],
+        cut: bool,
+        checksum: Option<String>,
+    ) -> (StatusCode, Value) {
+        let mut request = Request::builder()
+            .method("PUT")
+            .uri(format!("/uploads/{id}"))
+            .header("upload-offset", offset.to_string())
+            .header("content-type", "application/offset+octet-stream");
+        if let Some(sum) = checksum {
+            request = request.header("upload-chunk-sha256", sum);
+        }
+        let mut parts: Vec<Result<Bytes, std::io::Error>> = chunk
+            .chunks(4096)
+            .map(|c| Ok(Bytes::copy_from_slice(c)))
+            .collect();
+        if cut {
+            parts.push(Err(std::io::Error::other("link dropped")));
+        }
+        let body = Body::from_stream(futures::stream::iter(parts));
+        let (status, _, value) = self.send(request, body).await;
+        (status, value)
+    }
+
+    /// The acknowledged offset, read by HEAD (headers only) and checked against GET.
+    async fn offset(&self, id: &str) -> u64 {
+        let (status, headers, _) = self
+            .send(
+                Request::builder()
+                    .method("HEAD")
+                    .uri(format!("/uploads/{id}")),
+                Body::empty(),
+            )
+            .await;
+        assert_eq!(status, StatusCode::OK);
+        let head: u64 = headers["upload-offset"]
+            .to_str()
+            .expect("ascii")
+            .parse()
+            .expect("integer");
+        let (_, view) = self
+            .json("GET", &format!("/uploads/{id}"), Value::Null)
+            .await;
+        assert_eq!(view["offset"], json!(head), "HEAD and GET agree");
+        head
+    }
+
+    async fn commit(&self, id: &str) -> (StatusCode, Value) {
+        self.json("POST", &format!("/uploads/{id}/commit"), Value::Null)
+            .await
+    }
+}
+
+async fn fleet_client(store: &Store, state: &AppState, fleet: &str) -> Client {
+    Client {
+        state: state.clone(),
+        token: api_token(store, &Scope::Fleet(fleet.into())).await,
+    }
+}
+
+fn stored_clip(blobs: &Blobs, clip_id: &Value) -> Vec<u8> {
+    let id: ClipId = clip_id.as_str().expect("clip id").parse().expect("uuid");
+    std::fs::read(blobs.path(&BlobKey::clip_file(id, CLIP_FILE))).expect("stored clip")
+}
+
+/// `POST /clips` of a frames zip with `metadata`.
+async fn post_clip(client: &Client, zip: &[u8], metadata: Value) -> (StatusCode, Value) {
+    let (content_type, body) = multipart(&[
+        ("frames", Some("f.zip"), zip.to_vec()),
+        ("metadata", None, metadata.to_string().into_bytes()),
+    ]);
+    let request = Request::builder()
+        .method("POST")
+        .uri("/clips")
+        .header("content-type", content_type);
+    let (status, _, value) = client.send(request, Body::from(body)).await;
+    (status, value)
+}
+
+const METADATA: &str = r#"{"intrinsics": {"hfov_deg": 80}, "pairs": {"min_gap": 1, "max_gap": 2}}"#;
+
+#[tokio::test]
+async fn upload_cut_at_random_offsets_and_resumed_is_byte_identical() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for url in urls(dir.path(), "ingest_resume").await {
+        let (store, blobs, state) = setup(&url, dir.path(), clock()).await;
+        let client = fleet_client(&store, &state, "fleet-a").await;
+        let metadata: Value = serde_json::from_str(METADATA).expect("json");
+        // Several clips and seeds: cuts land at arbitrary bytes (inside PNGs, zip headers, …).
+        for seed in 0..3u64 {
+            let clip = clip_zip(6, seed);
+            let (status, created) = client.create(&clip, metadata.clone()).await;
+            assert_eq!(status, StatusCode::CREATED, "{created}");
+            let id = created["id"].as_str().expect("id").to_owned();
+            assert_eq!(created["offset"], 0);
+
+            let mut rng = ChaCha8Rng::seed_from_u64(100 + seed);
+            let mut cuts = 0;
+            loop {
+                let offset = client.offset(&id).await as usize;
+                if offset == clip.len() {
+                    break;
+                }
+                // Send the rest, but the link drops after a random number of bytes (or not).
+                let rest = clip.len() - offset;
+                let cut_after = rng.gen_range(1..=rest);
+                let cut = cut_after < rest || rng.gen_bool(0.2);
+                let (status, body) = client
+                    .put(&id, offset, &clip[offset..offset + cut_after], cut, None)
+                    .await;
+                if cut {
+                    cuts += 1;
+                    assert_eq!(status, StatusCode::BAD_REQUEST, "{body}");
+                    assert!(
+                        body["message"].as_str().unwrap_or("").contains("cut off"),
+                        "{body}"
+                    );
+                } else {
+                    assert_eq!(status, StatusCode::OK, "{body}");
+                }
+                // What arrived before the cut is acknowledged exactly.
+                assert_eq!(client.offset(&id).await as usize, offset + cut_after);
+                // A chunk at a stale offset is refused and changes nothing.
+                if offset > 0 && offset + cut_after < clip.len() {
+                    let (status, body) =
+                        client.put(&id, offset, &clip[offset..], false, None).await;
+                    assert_eq!(status, StatusCode::CONFLICT, "{body}");
+                    assert!(body["message"]
+                        .as_str()
+                        .unwrap_or("")
+                        .contains("resume from"));
+                }
+            }
+            assert!(cuts >= 1, "seed {seed}: the test must cut at least once");
+            let (status, done) = client.commit(&id).await;
+            assert_eq!(status, StatusCode::ACCEPTED, "{done}");
+            assert_eq!(
+                stored_clip(&blobs, &done["clip_id"]),
+                clip,
+                "byte-identical clip"
+            );
+            let upload: UploadId = id.parse().expect("uuid");
+            assert!(
+                !ChunkStore::of(&blobs).path(upload).exists(),
+                "committed bytes leave uploads/"
+            );
+            // A repeated commit (the 202 was lost) answers the same clip and job.
+            let (status, again) = client.commit(&id).await;
+            assert_eq!(status, StatusCode::ACCEPTED, "{again}");
+            assert_eq!(again, done);
+            let (_, view) = client
+                .json("GET", &format!("/uploads/{id}"), Value::Null)
+                .await;
+            assert_eq!(view["state"], "committed");
+            assert_eq!(view["job_id"], done["job_id"]);
+        }
+        // Another fleet cannot see, write or commit the session.
+        let clip = clip_zip(3, 9);
+        let (_, created) = client.create(&clip, metadata.clone()).await;
+        let id = created["id"].as_str().expect("id").to_owned();
+        let other = fleet_client(&store, &state, "fleet-b").await;
+        assert_eq!(
+            other.put(&id, 0, &clip, false, None).await.0,
+            StatusCode::NOT_FOUND
+        );
+        assert_eq!(other.commit(&id).await.0, StatusCode::NOT_FOUND);
+        // Committing before every byte arrived says where to resume.
+        let (status, body) = client.commit(&id).await;
+        assert_eq!(status, StatusCode::CONFLICT, "{body}");
+        assert!(
+            body["message"]
+                .as_str()
+                .unwrap_or("")
+                .contains("Upload-Offset 0"),
+            "{body}"
+        );
+        store.close().await;
+    }
+}
+
+#[tokio::test]
+async fn corrupted_chunk_is_rejected_and_a_corrupted_clip_fails_its_commit() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for url in urls(dir.path(), "ingest_corrupt").await {
+        let (store, blobs, state) = setup(&url, dir.path(), clock()).await;
+        let client = fleet_client(&store, &state, "fleet-a").await;
+        let metadata: Value = serde_json::from_str(METADATA).expect("json");
+        let clip = clip_zip(4, 7);
+        let (_, created) = client.create(&clip, metadata.clone()).await;
+        let id = created["id"].as_str().expect("id").to_owned();
+        let half = clip.len() / 2;
+
+        // A checksummed chunk with one flipped bit in transit: refused whole.
+        let mut corrupted = clip[..half].to_vec();
+        corrupted[half / 3] ^= 0x10;
+        let (status, body) = client
+            .put(&id, 0, &corrupted, false, Some(sha_hex(&clip[..half])))
+            .await;
+        assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{body}");
+        assert_eq!(body["code"], "checksum_mismatch");
+        assert_eq!(
+            client.offset(&id).await,
+            0,
+            "nothing of a bad chunk is acknowledged"
+        );
+        // The same chunk sent intact is acknowledged; so is a cut checksummed chunk not at all.
+        let (status, _) = client
+            .put(&id, 0, &clip[..half], false, Some(sha_hex(&clip[..half])))
+            .await;
+        assert_eq!(status, StatusCode::OK);
+        let (status, _) = client
+            .put(
+                &id,
+                half,
+                &clip[half..half + 10],
+                true,
+                Some(sha_hex(&clip[half..])),
+            )
+            .await;
+        assert_eq!(status, StatusCode::BAD_REQUEST);
+        assert_eq!(client.offset(&id).await as usize, half);
+        let (status, _) = client.put(&id, half, &clip[half..], false, None).await;
+        assert_eq!(status, StatusCode::OK);
+        let (status, done) = client.commit(&id).await;
+        assert_eq!(status, StatusCode::ACCEPTED, "{done}");
+        assert_eq!(stored_clip(&blobs, &done["clip_id"]), clip);
+
+        // Unchecksummed chunks carrying a corrupted byte: the commit's SHA-256 check refuses the
+        // clip, fails the session and removes its bytes.
+        let (_, created) = client.create(&clip, metadata.clone()).await;
+        let id = created["id"].as_str().expect("id").to_owned();
+        let mut bad = clip.clone();
+        bad[clip.len() - 5] ^= 0xff;
+        assert_eq!(
+            client.put(&id, 0, &bad, false, None).await.0,
+            StatusCode::OK
+        );
+        let (status, body) = client.commit(&id).await;
+        assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{body}");
+        assert_eq!(body["code"], "checksum_mismatch");
+        let (_, view) = client
+            .json("GET", &format!("/uploads/{id}"), Value::Null)
+            .await;
+        assert_eq!(view["state"], "failed");
+        assert!(view["clip_id"].is_null());
+        let upload: UploadId = id.parse().expect("uuid");
+        assert!(
+            !ChunkStore::of(&blobs).path(upload).exists(),
+            "failed bytes removed"
+        );
+        assert_eq!(client.commit(&id).await.0, StatusCode::CONFLICT);
+        store.close().await;
+    }
+}
+
+#[tokio::test]
+async fn abandoned_upload_expires_and_its_bytes_are_removed() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for url in urls(dir.path(), "ingest_expiry").await {
+        let clock = clock();
+        let (store, blobs, state) = setup(&url, dir.path(), clock.clone()).await;
+        let client = fleet_client(&store, &state, "fleet-a").await;
+        let metadata: Value = serde_json::from_str(METADATA).expect("json");
+        let clip = clip_zip(3, 3);
+        let (_, created) = client.create(&clip, metadata.clone()).await;
+        let id = created["id"].as_str().expect("id").to_owned();
+        let upload: UploadId = id.parse().expect("uuid");
+        assert_eq!(
+            client.put(&id, 0, &clip[..100], false, None).await.0,
+            StatusCode::OK
+        );
+        let chunks = ChunkStore::of(&blobs);
+        assert!(chunks.path(upload).exists());
+
+        // Activity keeps a session alive: just before the TTL nothing expires.
+        clock.advance(dashpose::ingest::UPLOAD_TTL - Duration::from_secs(60));
+        assert_eq!(
+            dashpose::ingest::expire_uploads(&store, &chunks)
+                .await
+                .expect("expire"),
+            0
+        );
+        clock.advance(Duration::from_secs(120));
+        assert_eq!(
+            dashpose::ingest::expire_uploads(&store, &chunks)
+                .await
+                .expect("expire"),
+            1
+        );
+        assert!(!chunks.path(upload).exists(), "expired bytes removed");
+        let (_, view) = client
+            .json("GET", &format!("/uploads/{id}"), Value::Null)
+            .await;
+        assert_eq!(view["state"], "expired");
+        let (status, body) = client.put(&id, 100, &clip[100..], false, None).await;
+        assert_eq!(status, StatusCode::GONE, "{body}");
+        assert_eq!(client.commit(&id).await.0, StatusCode::GONE);
+        store.close().await;
+    }
+}
+
+#[tokio::test]
+async fn device_camera_profile_supplies_intrinsics_and_missing_ones_are_a_clear_error() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for url in urls(dir.path(), "ingest_devices").await {
+        let (store, _blobs, state) = setup(&url, dir.path(), clock()).await;
+        let client = fleet_client(&store, &state, "fleet-a").await;
+        let (status, profile) = client
+            .json(
+                "PUT",
+                "/devices/cam-7/camera",
+                json!({"fx": 700.0, "fy": 710.0, "cx": 48.0, "cy": 32.0}),
+            )
+            .await;
+        assert_eq!(status, StatusCode::OK, "{profile}");
+        assert_eq!(profile["fx"], 700.0);
+        let (status, body) = client
+            .json(
+                "PUT",
+                "/devices/cam-7/camera",
+                json!({"fx": -1.0, "fy": 1.0, "cx": 0.0, "cy": 0.0}),
+            )
+            .await;
+        assert_eq!(status, StatusCode::BAD_REQUEST);
+        assert!(
+            body["message"]
+                .as_str()
+                .unwrap_or("")
+                .starts_with("camera.fx"),
+            "{body}"
+        );
+        let (status, _) = client
+            .json("PUT", "/devices/cam%207/camera", json!({"hfov_deg": 90}))
+            .await;
+        assert_eq!(status, StatusCode::BAD_REQUEST, "ids are path-safe");
+
+        let zip = clip_zip(3, 1);
+        // The device's profile is used when the upload names the device and gives no intrinsics.
+        let (status, created) = post_clip(&client, &zip, json!({"device_id": "cam-7"})).await;
+        assert_eq!(status, StatusCode::ACCEPTED, "{created}");
+        let clip_id: ClipId = created["clip_id"]
+            .as_str()
+            .expect("id")
+            .parse()
+            .expect("uuid");
+        let clip = store
+            .get_clip(&Scope::BackOffice, clip_id)
+            .await
+            .expect("read")
+            .expect("clip");
+        let spec: ClipSpec = serde_json::from_value(clip.metadata).expect("spec");
+        assert_eq!(
+            spec.camera,
+            CameraSpec::Pinhole(dashpose::geometry::Intrinsics::new(
+                700.0, 710.0, 48.0, 32.0
+            ))
+        );
+        // Explicit intrinsics win over the profile.
+        let (status, created) = post_clip(
+            &client,
+            &zip,
+            json!({"device_id": "cam-7", "intrinsics": {"hfov_deg": 75}}),
+        )
+        .await;
+        assert_eq!(status, StatusCode::ACCEPTED);
+        let clip_id: ClipId = created["clip_id"]
+            .as_str()
+            .expect("id")
+            .parse()
+            .expect("uuid");
+        let clip = store
+            .get_clip(&Scope::BackOffice, clip_id)
+            .await
+            .expect("read")
+            .expect("clip");
+        let spec: ClipSpec = serde_json::from_value(clip.metadata).expect("spec");
+        assert_eq!(spec.camera, CameraSpec::HfovDeg(75.0));
+
+        // Neither intrinsics nor a profile: the error names what to send.
+        let (status, body) = post_clip(&client, &zip, json!({"device_id": "cam-8"})).await;
+        assert_eq!(status, StatusCode::BAD_REQUEST);
+        let message = body["message"].as_str().unwrap_or("");
+        assert!(
+            message.contains("device `cam-8` has no camera profile"),
+            "{message}"
+        );
+        assert!(message.contains("PUT /devices/cam-8/camera"), "{message}");
+        let (status, body) = post_clip(&client, &zip, json!({})).await;
+        assert_eq!(status, StatusCode::BAD_REQUEST);
+        assert_eq!(body["code"], "missing_field");
+        let message = body["message"].as_str().unwrap_or("");
+        assert!(
+            message.contains("hfov_deg") && message.contains("device_id"),
+            "{message}"
+        );
+        // The same goes for a resumable upload, refused at creation.
+        let (status, body) = client.create(&zip, json!({"device_id": "cam-8"})).await;
+        assert_eq!(status, StatusCode::BAD_REQUEST, "{body}");
+
+        // Profiles are per fleet.
+        let other = fleet_client(&store, &state, "fleet-b").await;
+        assert_eq!(
+            other
+                .json("GET", "/devices/cam-7/camera", Value::Null)
+                .await
+                .0,
+            StatusCode::NOT_FOUND
+        );
+        let (status, _) = post_clip(&other, &zip, json!({"device_id": "cam-7"})).await;
+        assert_eq!(
+            status,
+            StatusCode::BAD_REQUEST,
+            "another fleet's profile is never used"
+        );
+        let (status, mine) = client
+            .json("GET", "/devices/cam-7/camera", Value::Null)
+            .await;
+        assert_eq!(status, StatusCode::OK);
+        assert_eq!(mine["fy"], 710.0);
+        store.close().await;
+    }
+}
