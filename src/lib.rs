@@ -38,5 +38,7 @@ pub mod synth;
 /// Camera telemetry: GPMF/CAMM in MP4, GPX/NMEA side files, alignment to frames, distance
 /// sampling, the gyro/GPS motion prior, GeoJSON. Uses `geometry` only.
 pub mod telemetry;
+/// Signed webhook deliveries of job events, retried with back-off, with a delivery log.
+pub mod webhooks;
 /// Bridges async and compute: claim loop, heartbeats, compute threads owning the pipeline.
 pub mod worker;

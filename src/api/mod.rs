@@ -10,6 +10,7 @@ pub mod cache;
 pub mod clips;
 pub mod devices;
 pub mod error;
+pub mod geo;
 pub mod jobs;
 pub mod limits;
 pub mod metadata;
@@ -17,6 +18,7 @@ pub mod ops;
 pub mod time;
 pub mod uploads;
 pub mod views;
+pub mod webhooks;
 
 use std::future::Future;
 use std::sync::Arc;
@@ -85,13 +87,15 @@ impl AppState {
         jobs::get_job_matches, jobs::get_job_metrics, jobs::get_job_events, jobs::cancel_job,
         jobs::retry_job, crate::dashboard::get_pair_matches_png, ops::healthz, ops::readyz, ops::metrics,
         uploads::create_upload, uploads::get_upload, uploads::put_chunk, uploads::commit_upload,
-        devices::put_device_camera, devices::get_device_camera,
+        devices::put_device_camera, devices::get_device_camera, geo::get_job_trajectory_geojson,
+        webhooks::create_webhook, webhooks::list_webhooks, webhooks::list_deliveries,
     ),
     components(schemas(error::ErrorCode, metadata::ClipMetadata)),
     tags(
         (name = "clips", description = "uploads"),
         (name = "uploads", description = "resumable uploads: create, send chunks at offsets, resume, commit"),
         (name = "devices", description = "camera profiles of recording devices"),
+        (name = "webhooks", description = "signed notifications of job events, retried, with a delivery log"),
         (name = "jobs", description = "processing runs: status, progress, control"),
         (name = "results", description = "poses, trajectories, matches, metrics"),
         (name = "ops", description = "health and monitoring"),
@@ -139,6 +143,11 @@ pub fn router(state: AppState) -> Router {
     Router::new()
         .route("/clips/{id}", get(jobs::get_clip))
         .route("/uploads", post(uploads::create_upload))
+        .route(
+            "/webhooks",
+            get(webhooks::list_webhooks).post(webhooks::create_webhook),
+        )
+        .route("/webhooks/{id}/deliveries", get(webhooks::list_deliveries))
         .route("/uploads/{id}", get(uploads::get_upload))
         .route(
             "/devices/{id}/camera",
@@ -147,6 +156,10 @@ pub fn router(state: AppState) -> Router {
         .route("/jobs", get(jobs::list_jobs))
         .route("/jobs/{id}", get(jobs::get_job))
         .route("/jobs/{id}/poses", get(jobs::get_job_poses))
+        .route(
+            "/jobs/{id}/trajectory.geojson",
+            get(geo::get_job_trajectory_geojson),
+        )
         .route("/jobs/{id}/matches", get(jobs::get_job_matches))
         .route("/jobs/{id}/metrics", get(jobs::get_job_metrics))
         .route("/jobs/{id}/events", get(jobs::get_job_events))

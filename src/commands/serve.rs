@@ -102,17 +102,20 @@ pub(super) async fn sweep_orphans(store: &Store, blobs: &Blobs, min_age: std::ti
     }
 }
 
-/// Every [`crate::ingest::EXPIRY_SWEEP_EVERY`]: expires abandoned resumable uploads (removing
+/// Every [`crate::ingest::HOUSEKEEPING_EVERY`]: expires abandoned resumable uploads (removing
 /// their bytes) and sends due webhook deliveries. Failures are logged, never fatal.
 async fn ingest_housekeeping(store: Store, blobs: Blobs) {
     let chunks = crate::ingest::ChunkStore::of(&blobs);
-    let mut tick = tokio::time::interval(crate::ingest::EXPIRY_SWEEP_EVERY);
+    let mut tick = tokio::time::interval(crate::ingest::HOUSEKEEPING_EVERY);
     loop {
         tick.tick().await;
         match crate::ingest::expire_uploads(&store, &chunks).await {
             Ok(0) => {}
             Ok(n) => tracing::info!(expired = n, "expired abandoned uploads"),
             Err(error) => tracing::warn!(%error, "upload expiry failed"),
+        }
+        if let Err(error) = crate::webhooks::deliver_due(&store).await {
+            tracing::warn!(%error, "webhook deliveries failed");
         }
     }
 }

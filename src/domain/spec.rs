@@ -208,6 +208,13 @@ pub struct PairRecord {
     pub failure: Option<String>,
     /// Stage milliseconds of this pair.
     pub timings: Vec<(String, f64)>,
+    /// Which motion prior the estimate used: `none`, `regressor`, `telemetry` (gyro + GPS) or
+    /// `combined` (absent in records from before telemetry).
+    #[serde(default)]
+    pub prior_source: Option<String>,
+    /// GPS distance between the two frames, metres: the pair's metric scale.
+    #[serde(default)]
+    pub scale_m: Option<f64>,
 }
 
 /// Keypoints, matches and inlier flags of one pair (`pair_results.matches`).

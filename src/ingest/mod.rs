@@ -28,8 +28,8 @@ pub const UPLOADS_DIR: &str = "uploads";
 pub const UPLOAD_TTL: Duration = Duration::from_secs(24 * 3600);
 /// Largest chunk one `PUT` may carry, bytes (a client cuts a clip into chunks of at most this).
 pub const MAX_CHUNK_BYTES: u64 = 64 << 20;
-/// How often `dashpose serve` looks for expired sessions.
-pub const EXPIRY_SWEEP_EVERY: Duration = Duration::from_secs(60);
+/// How often `dashpose serve` looks for expired sessions and sends due webhook deliveries.
+pub const HOUSEKEEPING_EVERY: Duration = Duration::from_secs(5);
 /// Read buffer of the commit-time hash, bytes.
 const HASH_BUFFER: usize = 1 << 20;
 

@@ -584,6 +584,28 @@ macro_rules! ingest_sql {
                     Ok(())
                 }
 
+                /// Queues `job.{status}` for every finished job a webhook hears about that finished
+                /// after the webhook was created; the unique index keeps each event once.
+                pub(in $crate::store) async fn insert_finished_job_events(&self, now: UnixMillis) -> Result<u64> {
+                    Ok(sqlx::query(
+                        "INSERT INTO webhook_deliveries (id, webhook_id, fleet, job_id, event, payload, \
+                         state, attempts, next_at, created_at) \
+                         SELECT $2, w.id, j.fleet, j.id, 'job.' || j.status, $3, 'pending', 0, $1, $1 \
+                         FROM jobs j JOIN webhooks w ON COALESCE(w.fleet, '') = COALESCE(j.fleet, '') \
+                         AND (w.job_id IS NULL OR w.job_id = j.id) \
+                         WHERE j.status IN ('succeeded', 'failed', 'canceled') \
+                         AND j.finished_at >= w.created_at \
+                         AND NOT EXISTS (SELECT 1 FROM webhook_deliveries d WHERE d.webhook_id = w.id \
+                         AND d.job_id = j.id) LIMIT 1 ON CONFLICT DO NOTHING")
+                        .bind(now.0)
+                        .bind(uuid::Uuid::now_v7())
+                        .bind(Json(serde_json::json!({})))
+                        .execute(&self.pool)
+                        .await
+                        .map_err(db("queue_finished_job_events"))?
+                        .rows_affected())
+                }
+
                 pub(in $crate::store) async fn select_deliveries(
                     &self, scope: &Scope, webhook: WebhookId,
                 ) -> Result<Vec<DeliveryRow>> {
@@ -755,6 +777,15 @@ impl Store {
             }
         }
         Ok(queued)
+    }
+
+    /// Queues the final-state event of every finished job for the webhooks that hear about it
+    /// (one event per webhook and job, only for jobs that finished after the webhook was
+    /// registered). Returns how many were queued. One row per statement, because each needs a
+    /// fresh id; the caller loops until it returns 0.
+    pub async fn queue_finished_job_events(&self) -> Result<u64> {
+        let now = self.now();
+        on_backend!(self.insert_finished_job_events(now))
     }
 
     /// Up to `limit` pending deliveries that are due, each held for `hold` (a sender that dies

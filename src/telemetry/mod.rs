@@ -47,6 +47,11 @@ pub enum TelemetryError {
     Malformed { what: String },
 }
 
+/// serde_json writes NaN as `null`; read it back as NaN.
+fn f64_or_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
 /// Where samples came from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -63,9 +68,11 @@ pub struct GpsSample {
     pub t: f64,
     pub lat: f64,
     pub lon: f64,
-    /// Metres (WGS84 ellipsoid for GPMF); NaN when unknown.
+    /// Metres (WGS84 ellipsoid for GPMF); NaN when unknown (`null` in JSON).
+    #[serde(deserialize_with = "f64_or_nan")]
     pub alt: f64,
-    /// Ground speed, m/s; NaN when unknown.
+    /// Ground speed, m/s; NaN when unknown (`null` in JSON).
+    #[serde(deserialize_with = "f64_or_nan")]
     pub speed: f64,
     /// 0 none, 2 = 2D, 3 = 3D (GPMF GPSF); `None` when the source does not say.
     pub fix: Option<u8>,
@@ -291,7 +298,8 @@ pub fn camm_sample(bytes: &[u8], t: f64, out: &mut Telemetry) -> Result<(), Tele
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct FrameTelemetry {
     pub frame: u32,
-    /// Seconds from the clip's start.
+    /// Seconds from the clip's start; NaN (`null`) when the frame's time is unknown.
+    #[serde(deserialize_with = "f64_or_nan")]
     pub t: f64,
     /// GPS interpolated linearly to `t` (nearest fix's fix quality and DOP); `None` outside
     /// the GPS record or when the bracketing fixes are more than [`MAX_GPS_GAP_S`] apart.
@@ -354,7 +362,12 @@ pub fn integrate_gyro(
     t1: f64,
     axes: &ImuToCamera,
 ) -> Option<UnitQuaternion<f64>> {
-    if gyro.is_empty() || t1 <= t0 || gyro[0].t > t0 + 0.05 || gyro[gyro.len() - 1].t < t1 - 0.05 {
+    if !(t0.is_finite() && t1.is_finite())
+        || gyro.is_empty()
+        || t1 <= t0
+        || gyro[0].t > t0 + 0.05
+        || gyro[gyro.len() - 1].t < t1 - 0.05
+    {
         return None;
     }
     let start = gyro.partition_point(|s| s.t <= t0).saturating_sub(1);
@@ -573,4 +586,112 @@ pub fn clip_telemetry(path: &Path, frame_times: &[f64]) -> ClipTelemetry {
         stationary: stationary_stretches(&frames),
         frames,
     }
+}
+
+impl ClipTelemetry {
+    /// The stored record (`telemetry.json`), when it parses and has usable samples.
+    pub fn from_json(bytes: &[u8]) -> Option<Self> {
+        serde_json::from_slice::<Self>(bytes)
+            .ok()
+            .filter(|t| t.is_usable())
+    }
+}
+
+/// A GeoJSON `FeatureCollection` of a job: the GPS track of its frames (`gps`) and its visual
+/// trajectory (`trajectory`, camera centres in the first camera's frame, x right, y down,
+/// z forward) with every chained step scaled to the GPS distance between its frames and the
+/// horizontal plane (x, z) rotated and shifted onto east/north by least squares (2D Procrustes,
+/// no scale: the steps are metric already). `None` without any GPS fix.
+pub fn geojson(
+    frames: &[FrameTelemetry],
+    trajectory: &[(u32, [f64; 3])],
+) -> Option<serde_json::Value> {
+    let origin = frames.iter().find_map(|f| f.gps)?;
+    let gps_line: Vec<serde_json::Value> = frames
+        .iter()
+        .filter_map(|f| f.gps)
+        .map(|g| serde_json::json!([g.lon, g.lat]))
+        .collect();
+    // Metric camera centres: each unit step scaled by the GPS distance of its frames.
+    let mut metric: Vec<(u32, [f64; 2])> = Vec::with_capacity(trajectory.len());
+    let mut scaled_steps = 0usize;
+    for (k, &(frame, p)) in trajectory.iter().enumerate() {
+        let Some(&(prev_frame, prev)) = k.checked_sub(1).and_then(|p| trajectory.get(p)) else {
+            metric.push((frame, [p[0], p[2]]));
+            continue;
+        };
+        let step = [p[0] - prev[0], p[2] - prev[2]];
+        let scale = prior::gps_distance(frames, prev_frame, frame).map(|d| {
+            scaled_steps += 1;
+            let len =
+                ((p[0] - prev[0]).powi(2) + (p[1] - prev[1]).powi(2) + (p[2] - prev[2]).powi(2))
+                    .sqrt();
+            if len > 0.0 {
+                d / len
+            } else {
+                0.0
+            }
+        });
+        let s = scale.unwrap_or(1.0);
+        let last = metric[k - 1].1;
+        metric.push((frame, [last[0] + s * step[0], last[1] + s * step[1]]));
+    }
+    // Procrustes over frames with both a metric centre and a GPS fix.
+    let pairs: Vec<([f64; 2], [f64; 2])> = metric
+        .iter()
+        .filter_map(|&(frame, xz)| {
+            let g = frames.get(frame as usize)?.gps?;
+            Some((xz, east_north_m(&origin, &g)))
+        })
+        .collect();
+    let n = pairs.len().max(1) as f64;
+    let (mut ca, mut cb) = ([0.0; 2], [0.0; 2]);
+    for (a, b) in &pairs {
+        ca = [ca[0] + a[0] / n, ca[1] + a[1] / n];
+        cb = [cb[0] + b[0] / n, cb[1] + b[1] / n];
+    }
+    let (mut dot, mut cross) = (0.0, 0.0);
+    for (a, b) in &pairs {
+        let (a, b) = ([a[0] - ca[0], a[1] - ca[1]], [b[0] - cb[0], b[1] - cb[1]]);
+        dot += a[0] * b[0] + a[1] * b[1];
+        cross += a[0] * b[1] - a[1] * b[0];
+    }
+    let theta = cross.atan2(dot);
+    let (c, s) = (theta.cos(), theta.sin());
+    let place = |xz: [f64; 2]| {
+        let (x, z) = (xz[0] - ca[0], xz[1] - ca[1]);
+        [c * x - s * z + cb[0], s * x + c * z + cb[1]]
+    };
+    let rms = (pairs
+        .iter()
+        .map(|(a, b)| {
+            let p = place(*a);
+            (p[0] - b[0]).powi(2) + (p[1] - b[1]).powi(2)
+        })
+        .sum::<f64>()
+        / n)
+        .sqrt();
+    let trajectory_line: Vec<serde_json::Value> = metric
+        .iter()
+        .map(|&(_, xz)| {
+            let [lon, lat] = lon_lat_from_east_north(&origin, place(xz));
+            serde_json::json!([lon, lat])
+        })
+        .collect();
+    Some(serde_json::json!({
+        "type": "FeatureCollection",
+        "features": [
+            {"type": "Feature",
+             "properties": {"name": "gps", "frames": frames.iter().filter(|f| f.gps.is_some()).count()},
+             "geometry": {"type": "LineString", "coordinates": gps_line}},
+            {"type": "Feature",
+             "properties": {
+                "name": "trajectory",
+                "frames": metric.iter().map(|m| m.0).collect::<Vec<_>>(),
+                "steps_scaled_by_gps": scaled_steps,
+                "fit_rms_m": rms,
+             },
+             "geometry": {"type": "LineString", "coordinates": trajectory_line}},
+        ],
+    }))
 }

@@ -15,12 +15,13 @@ use super::TaskError;
 use crate::blobs::Blobs;
 use crate::domain::spec::PairBatch;
 use crate::domain::{Clip, JobId};
-use crate::geometry::Intrinsics;
+use crate::geometry::{Intrinsics, RelativePose};
 use crate::pipeline::decode::DecodeLimits;
 use crate::pipeline::{
     Features, PairEstimate, Pipeline, PipelineConfig, PipelineError, StageTimings,
 };
 use crate::store::Completion;
+use crate::telemetry::prior::{combine, PriorSource};
 
 /// What a worker needs from the pipeline: the two calls the queue's tasks make. `Pipeline`
 /// implements it; tests substitute their own to drive the service without a feature extractor.
@@ -33,6 +34,24 @@ pub trait Compute {
         k_a: &Intrinsics,
         k_b: &Intrinsics,
     ) -> PairEstimate;
+
+    /// [`Compute::estimate_pair`] with the camera's telemetry prior for the pair, when the clip
+    /// has one; answers which prior the estimate used. The default ignores it (stand-ins).
+    fn estimate_pair_with_telemetry(
+        &mut self,
+        a: &Features,
+        b: &Features,
+        k_a: &Intrinsics,
+        k_b: &Intrinsics,
+        _telemetry: Option<&RelativePose>,
+    ) -> (PairEstimate, PriorSource) {
+        let estimate = self.estimate_pair(a, b, k_a, k_b);
+        let source = match estimate.prior {
+            Some(_) => PriorSource::Regressor,
+            None => PriorSource::None,
+        };
+        (estimate, source)
+    }
 }
 
 impl Compute for Pipeline {
@@ -48,6 +67,23 @@ impl Compute for Pipeline {
         k_b: &Intrinsics,
     ) -> PairEstimate {
         Pipeline::estimate_pair(self, a, b, k_a, k_b)
+    }
+
+    fn estimate_pair_with_telemetry(
+        &mut self,
+        a: &Features,
+        b: &Features,
+        k_a: &Intrinsics,
+        k_b: &Intrinsics,
+        telemetry: Option<&RelativePose>,
+    ) -> (PairEstimate, PriorSource) {
+        let mut source = PriorSource::None;
+        let estimate = Pipeline::estimate_pair_with(self, a, b, k_a, k_b, |regressed| {
+            let (prior, used) = combine(telemetry, regressed.as_ref());
+            source = used;
+            prior
+        });
+        (estimate, source)
     }
 }
 

@@ -13,15 +13,17 @@ use super::compute::Compute;
 use super::TaskError;
 use crate::blobs::{BlobKey, Blobs};
 use crate::domain::spec::{
-    ClipSpec, MatchRecord, MetricsRecord, PairBatch, PairMetric, PairRecord, PlannedPair,
-    PoseRecord, TrajectoryPoint, CLIP_FILE, GROUND_TRUTH_FILE,
+    ClipSource, ClipSpec, MatchRecord, MetricsRecord, PairBatch, PairMetric, PairRecord,
+    PlannedPair, PoseRecord, SamplingSpec, TrajectoryPoint, CLIP_FILE, GROUND_TRUTH_FILE,
 };
 use crate::domain::{Clip, JobId, NewTask, PairResult, Task, TaskKind};
 use crate::geometry::{pose_auc, RelativePose};
-use crate::pipeline::decode::{decode_clip, DecodeLimits, Sampling};
+use crate::pipeline::decode::{decode_clip, DecodeLimits, FrameFile, Sampling};
 use crate::pipeline::image_io::load_gray;
 use crate::pipeline::{Features, PairEstimate, StageTimings};
 use crate::store::Completion;
+use crate::telemetry;
+use crate::telemetry::prior as telemetry_prior;
 
 /// Pairs per `pairs` task: small enough that a lost lease costs seconds, large enough that queue
 /// round trips are noise next to the matching.
@@ -147,6 +149,12 @@ fn prepare_in(
         decode_clip(&clip_path, sampling_of(spec), scratch, limits)
     })?;
     let frame_count = frames.len() as u32;
+    if spec.source == ClipSource::Video {
+        let stored = timings.time("telemetry", || {
+            store_telemetry(blobs, job, spec, &clip_path, &frames)
+        });
+        stored?;
+    }
     // Plan and check the ground truth before the expensive part, so a bad request fails fast.
     let planned: Vec<PlannedPair> = spec
         .pairs
@@ -211,6 +219,43 @@ fn prepare_in(
     Ok((frame_count, planned, intrinsics))
 }
 
+/// Reads the clip's camera telemetry (GPMF/CAMM), aligns it to the sampled frames and stores it
+/// as the job's `telemetry.json`. Missing or broken telemetry is logged and stored as a report
+/// (never a task failure); only the blob write can fail.
+fn store_telemetry(
+    blobs: &Blobs,
+    job: JobId,
+    spec: &ClipSpec,
+    clip_path: &Path,
+    frames: &[FrameFile],
+) -> Result<(), TaskError> {
+    let source_times = telemetry::video_frame_times(clip_path).unwrap_or_default();
+    let frame_times: Vec<f64> = frames
+        .iter()
+        .enumerate()
+        .map(|(k, f)| match (spec.sampling, f.source_index) {
+            (SamplingSpec::Fps(fps), _) => k as f64 / fps,
+            (_, Some(i)) => source_times.get(i).copied().unwrap_or(f64::NAN),
+            (_, None) => f64::NAN,
+        })
+        .collect();
+    let record = telemetry::clip_telemetry(clip_path, &frame_times);
+    if !record.warnings.is_empty() {
+        tracing::info!(%job, warnings = ?record.warnings, "clip telemetry: reported and ignored");
+    }
+    let bytes = serde_json::to_vec(&record).map_err(|e| TaskError::BadPayload(e.to_string()))?;
+    blobs.put_sync(&BlobKey::job_file(job, telemetry::TELEMETRY_FILE), &bytes)?;
+    Ok(())
+}
+
+/// The job's stored telemetry, when prepare found a usable one.
+pub fn stored_telemetry(blobs: &Blobs, job: JobId) -> Option<telemetry::ClipTelemetry> {
+    let bytes = blobs
+        .read_sync(&BlobKey::job_file(job, telemetry::TELEMETRY_FILE))
+        .ok()?;
+    telemetry::ClipTelemetry::from_json(&bytes)
+}
+
 /// Keypoints taking part in a match, each listed once, and matches indexing into those lists.
 fn match_record(a: &Features, b: &Features, estimate: &PairEstimate) -> MatchRecord {
     let mut record = MatchRecord {
@@ -252,6 +297,7 @@ pub fn pairs(
     let mut cache: BTreeMap<u32, Features> = BTreeMap::new();
     let mut timings = StageTimings::default();
     let mut results = Vec::with_capacity(batch.pairs.len());
+    let telemetry = stored_telemetry(blobs, job);
     for pair in &batch.pairs {
         stop.check()?;
         for frame in [pair.i, pair.j] {
@@ -265,7 +311,15 @@ pub fn pairs(
             }
         }
         let (a, b) = (&cache[&pair.i], &cache[&pair.j]);
-        let estimate = compute.estimate_pair(a, b, &batch.intrinsics, &batch.intrinsics);
+        let frames = telemetry.as_ref().map_or(&[][..], |t| &t.frames[..]);
+        let tel = telemetry_prior::pair_prior(frames, pair.i, pair.j);
+        let (estimate, prior_source) = compute.estimate_pair_with_telemetry(
+            a,
+            b,
+            &batch.intrinsics,
+            &batch.intrinsics,
+            tel.as_ref().map(|p| &p.pose),
+        );
         timings.merge(&estimate.timings);
         let record = PairRecord {
             pose: estimate
@@ -278,6 +332,8 @@ pub fn pairs(
             num_matches: estimate.matches.len() as u32,
             failure: estimate.failure.clone(),
             timings: estimate.timings.stages.clone(),
+            prior_source: Some(prior_source.as_str().to_owned()),
+            scale_m: telemetry_prior::gps_distance(frames, pair.i, pair.j),
         };
         let matches = match_record(a, b, &estimate);
         let json = |v: serde_json::Result<serde_json::Value>| {

@@ -560,3 +560,345 @@ async fn device_camera_profile_supplies_intrinsics_and_missing_ones_are_a_clear_
         store.close().await;
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// Telemetry through the service, and webhooks.
+
+/// A stand-in compute: one keypoint per frame, and a pair's pose is its telemetry prior when
+/// the worker hands one over (so the test sees the prior travel from the clip to the pair).
+struct TelemetryEcho;
+
+impl dashpose::worker::Compute for TelemetryEcho {
+    fn extract(
+        &mut self,
+        image: &image::GrayImage,
+    ) -> Result<
+        (
+            dashpose::pipeline::Features,
+            dashpose::pipeline::StageTimings,
+        ),
+        dashpose::pipeline::PipelineError,
+    > {
+        let features = dashpose::pipeline::Features {
+            width: image.width(),
+            height: image.height(),
+            ..dashpose::pipeline::Features::default()
+        };
+        Ok((features, dashpose::pipeline::StageTimings::default()))
+    }
+
+    fn estimate_pair(
+        &mut self,
+        _: &dashpose::pipeline::Features,
+        _: &dashpose::pipeline::Features,
+        _: &dashpose::geometry::Intrinsics,
+        _: &dashpose::geometry::Intrinsics,
+    ) -> dashpose::pipeline::PairEstimate {
+        dashpose::pipeline::PairEstimate {
+            failure: Some("stand-in: no telemetry".into()),
+            ..Default::default()
+        }
+    }
+
+    fn estimate_pair_with_telemetry(
+        &mut self,
+        a: &dashpose::pipeline::Features,
+        b: &dashpose::pipeline::Features,
+        k_a: &dashpose::geometry::Intrinsics,
+        k_b: &dashpose::geometry::Intrinsics,
+        telemetry: Option<&dashpose::geometry::RelativePose>,
+    ) -> (
+        dashpose::pipeline::PairEstimate,
+        dashpose::telemetry::prior::PriorSource,
+    ) {
+        match telemetry {
+            Some(prior) => (
+                dashpose::pipeline::PairEstimate {
+                    pose: Some(*prior),
+                    prior: Some(*prior),
+                    confidence: 1.0,
+                    ..Default::default()
+                },
+                dashpose::telemetry::prior::PriorSource::Telemetry,
+            ),
+            None => (
+                self.estimate_pair(a, b, k_a, k_b),
+                dashpose::telemetry::prior::PriorSource::None,
+            ),
+        }
+    }
+}
+
+/// Accepts HTTP requests on a local port, answering `status`; returns the requests' raw bytes.
+async fn receiver(status: u16) -> (String, tokio::task::JoinHandle<Vec<Vec<u8>>>) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .expect("bind");
+    let url = format!("http://{}/hook", listener.local_addr().expect("addr"));
+    let task = tokio::spawn(async move {
+        let mut got = Vec::new();
+        while let Ok(Ok((mut socket, _))) =
+            tokio::time::timeout(Duration::from_secs(5), listener.accept()).await
+        {
+            let mut request = Vec::new();
+            let mut buffer = [0u8; 4096];
+            // Head, then the declared body.
+            loop {
+                let n = socket.read(&mut buffer).await.unwrap_or(0);
+                request.extend_from_slice(&buffer[..n]);
+                let text = String::from_utf8_lossy(&request).to_string();
+                if let Some(head_end) = text.find("\r\n\r\n") {
+                    let len: usize = text
+                        .lines()
+                        .find_map(|l| l.strip_prefix("Content-Length: "))
+                        .and_then(|v| v.trim().parse().ok())
+                        .unwrap_or(0);
+                    if request.len() >= head_end + 4 + len || n == 0 {
+                        break;
+                    }
+                } else if n == 0 {
+                    break;
+                }
+            }
+            let answer = format!("HTTP/1.1 {status} X\r\nContent-Length: 0\r\n\r\n");
+            let _ = socket.write_all(answer.as_bytes()).await;
+            got.push(request);
+            if got.len() == 1 {
+                break;
+            }
+        }
+        got
+    });
+    (url, task)
+}
+
+#[tokio::test]
+async fn gopro_clip_gets_per_frame_telemetry_telemetry_priors_a_geojson_track_and_a_signed_webhook()
+{
+    let Some(data) = dashpose::dataset::shared_data_dir() else {
+        eprintln!("skipping: shared data not found (set DASHPOSE_DATA)");
+        return;
+    };
+    let clip = std::fs::read(data.join("gopro_gpmf_videos/max-heromode.mp4")).expect("gopro clip");
+    if std::process::Command::new("ffmpeg")
+        .arg("-version")
+        .output()
+        .is_err()
+    {
+        eprintln!("skipping: ffmpeg is not installed");
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let url = format!("sqlite://{}", dir.path().join("e2e.db").display());
+    let (store, blobs, state) = setup(
+        &url,
+        dir.path(),
+        Arc::new(ManualClock::new(dashpose::domain::UnixMillis::now())),
+    )
+    .await;
+    let client = fleet_client(&store, &state, "fleet-a").await;
+    // A fleet webhook that answers 204, and one whose receiver is gone (retried later).
+    let (hook_url, hook) = receiver(204).await;
+    let (status, created_hook) = client
+        .json(
+            "POST",
+            "/webhooks",
+            json!({"url": hook_url, "secret": "0123456789abcdef-secret"}),
+        )
+        .await;
+    assert_eq!(status, StatusCode::CREATED, "{created_hook}");
+    let (status, dead_hook) = client
+        .json(
+            "POST",
+            "/webhooks",
+            json!({"url": "http://127.0.0.1:9/gone"}),
+        )
+        .await;
+    assert_eq!(status, StatusCode::CREATED, "{dead_hook}");
+    assert!(
+        dead_hook["secret"].as_str().unwrap_or("").len() >= 16,
+        "a secret is generated"
+    );
+    let (status, _) = client
+        .json("POST", "/webhooks", json!({"url": "https://x/y"}))
+        .await;
+    assert_eq!(status, StatusCode::BAD_REQUEST);
+
+    let factory: dashpose::worker::ComputeFactory =
+        Arc::new(|| Ok(Box::new(TelemetryEcho) as Box<dyn dashpose::worker::Compute>));
+    let pool = dashpose::worker::WorkerPool::spawn(
+        store.clone(),
+        blobs.clone(),
+        dashpose::worker::WorkerConfig {
+            threads: 1,
+            poll: Duration::from_millis(50),
+            shutdown_grace: Duration::from_secs(5),
+            name: "ingest-test".into(),
+            ..dashpose::worker::WorkerConfig::default()
+        },
+        factory,
+    )
+    .expect("workers");
+    let (content_type, body) = multipart(&[
+        ("video", Some("max.mp4"), clip),
+        (
+            "metadata",
+            None,
+            br#"{"intrinsics": {"hfov_deg": 118}, "sampling": {"every_nth": 10}}"#.to_vec(),
+        ),
+    ]);
+    let (status, _, created) = client
+        .send(
+            Request::builder()
+                .method("POST")
+                .uri("/clips")
+                .header("content-type", content_type),
+            Body::from(body),
+        )
+        .await;
+    assert_eq!(status, StatusCode::ACCEPTED, "{created}");
+    let job = created["job_id"].as_str().expect("job").to_owned();
+    let started = std::time::Instant::now();
+    loop {
+        let (_, view) = client
+            .json("GET", &format!("/jobs/{job}"), Value::Null)
+            .await;
+        if view["status"] == "succeeded" {
+            break;
+        }
+        assert!(view["status"] != "failed", "{view}");
+        assert!(started.elapsed() < Duration::from_secs(120), "{view}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    pool.shutdown().await;
+
+    // Every pair used the telemetry prior and carries its GPS distance.
+    let job_id: dashpose::domain::JobId = job.parse().expect("uuid");
+    let results = store
+        .pair_poses(&Scope::BackOffice, job_id)
+        .await
+        .expect("pairs");
+    assert_eq!(
+        results.len(),
+        31,
+        "32 frames (every 10th of 315), consecutive pairs"
+    );
+    let with_prior = results
+        .iter()
+        .filter(|r| r.result["prior_source"] == "telemetry")
+        .count();
+    let scaled = results
+        .iter()
+        .filter(|r| r.result["scale_m"].as_f64().is_some())
+        .count();
+    println!("pairs with the telemetry prior {with_prior}/31, with a GPS scale {scaled}/31");
+    assert!(with_prior >= 30 && scaled >= 28, "{with_prior} {scaled}");
+
+    // The track on the map.
+    let (status, headers, geo) = client
+        .send(
+            Request::builder()
+                .method("GET")
+                .uri(format!("/jobs/{job}/trajectory.geojson")),
+            Body::empty(),
+        )
+        .await;
+    assert_eq!(status, StatusCode::OK, "{geo}");
+    assert_eq!(headers["content-type"], "application/geo+json");
+    assert_eq!(geo["type"], "FeatureCollection");
+    let gps = geo["features"][0]["geometry"]["coordinates"]
+        .as_array()
+        .expect("gps line");
+    let trajectory = geo["features"][1]["geometry"]["coordinates"]
+        .as_array()
+        .expect("trajectory");
+    let rms = geo["features"][1]["properties"]["fit_rms_m"]
+        .as_f64()
+        .expect("rms");
+    println!(
+        "geojson: gps {} points, trajectory {} points, fit rms {rms:.2} m",
+        gps.len(),
+        trajectory.len()
+    );
+    assert!(gps.len() >= 28 && trajectory.len() >= 28);
+    for p in trajectory {
+        let (lon, lat) = (p[0].as_f64().expect("lon"), p[1].as_f64().expect("lat"));
+        assert!(
+            (lat - 33.1268).abs() < 0.01 && (lon + 117.3273).abs() < 0.01,
+            "{p}"
+        );
+    }
+    assert!(rms.is_finite() && rms < 50.0, "{rms}");
+
+    // Webhooks: one signed POST to the live receiver; the dead one is retried later.
+    let sent = dashpose::webhooks::deliver_due(&store)
+        .await
+        .expect("deliver");
+    assert_eq!(sent, 2);
+    let requests = hook.await.expect("receiver");
+    let request = String::from_utf8(requests[0].clone()).expect("utf8");
+    let (head, body) = request.split_once("\r\n\r\n").expect("http request");
+    assert!(head.contains("Dashpose-Event: job.succeeded"), "{head}");
+    let signature = head
+        .lines()
+        .find_map(|l| l.strip_prefix("Dashpose-Signature: "))
+        .expect("signature header");
+    let t: i64 = signature
+        .split(',')
+        .next()
+        .and_then(|t| t.strip_prefix("t="))
+        .and_then(|t| t.parse().ok())
+        .expect("t=");
+    assert_eq!(
+        signature,
+        dashpose::webhooks::signature("0123456789abcdef-secret", t, body.as_bytes()),
+        "HMAC-SHA256 over t.body"
+    );
+    let event: Value = serde_json::from_str(body).expect("json body");
+    assert_eq!(event["job_id"], json!(job));
+    let hook_id = created_hook["id"].as_str().expect("id");
+    let (_, log) = client
+        .json(
+            "GET",
+            &format!("/webhooks/{hook_id}/deliveries"),
+            Value::Null,
+        )
+        .await;
+    assert_eq!(log[0]["state"], "delivered", "{log}");
+    assert_eq!(log[0]["last_status"], 204);
+    let dead_id = dead_hook["id"].as_str().expect("id");
+    let (_, log) = client
+        .json(
+            "GET",
+            &format!("/webhooks/{dead_id}/deliveries"),
+            Value::Null,
+        )
+        .await;
+    assert_eq!(log[0]["state"], "pending", "{log}");
+    assert_eq!(log[0]["attempts"], 1);
+    assert!(log[0]["last_error"].as_str().is_some(), "{log}");
+    // Not due yet (back-off), and the delivered one is never sent twice.
+    assert_eq!(
+        dashpose::webhooks::deliver_due(&store)
+            .await
+            .expect("deliver"),
+        0
+    );
+    // Another fleet sees neither webhook.
+    let other = fleet_client(&store, &state, "fleet-b").await;
+    let (_, list) = other.json("GET", "/webhooks", Value::Null).await;
+    assert_eq!(list, json!([]));
+    assert_eq!(
+        other
+            .json(
+                "GET",
+                &format!("/webhooks/{hook_id}/deliveries"),
+                Value::Null
+            )
+            .await
+            .0,
+        StatusCode::NOT_FOUND
+    );
+    store.close().await;
+}
