@@ -88,7 +88,7 @@ impl AppState {
         jobs::retry_job, crate::dashboard::get_pair_matches_png, ops::healthz, ops::readyz, ops::metrics,
         uploads::create_upload, uploads::get_upload, uploads::put_chunk, uploads::commit_upload,
         devices::put_device_camera, devices::get_device_camera, geo::get_job_trajectory_geojson,
-        webhooks::create_webhook, webhooks::list_webhooks, webhooks::list_deliveries,
+        geo::get_job_telemetry, webhooks::create_webhook, webhooks::list_webhooks, webhooks::list_deliveries,
     ),
     components(schemas(error::ErrorCode, metadata::ClipMetadata)),
     tags(
@@ -156,6 +156,7 @@ pub fn router(state: AppState) -> Router {
         .route("/jobs", get(jobs::list_jobs))
         .route("/jobs/{id}", get(jobs::get_job))
         .route("/jobs/{id}/poses", get(jobs::get_job_poses))
+        .route("/jobs/{id}/telemetry", get(geo::get_job_telemetry))
         .route(
             "/jobs/{id}/trajectory.geojson",
             get(geo::get_job_trajectory_geojson),

@@ -183,6 +183,12 @@ pub fn read_moov<R: Read + Seek>(file: &mut R) -> Result<Vec<u8>, TelemetryError
         }
         pos = pos.saturating_add(size);
     }
+    if pos > 0 {
+        // Valid boxes but no `moov` (written last by most cameras): an unfinished file.
+        return Err(malformed(
+            "no moov box: the file is truncated or was never finished",
+        ));
+    }
     Err(TelemetryError::NotMp4)
 }
 

@@ -795,6 +795,17 @@ async fn gopro_clip_gets_per_frame_telemetry_telemetry_priors_a_geojson_track_an
     println!("pairs with the telemetry prior {with_prior}/31, with a GPS scale {scaled}/31");
     assert!(with_prior >= 30 && scaled >= 28, "{with_prior} {scaled}");
 
+    // The per-frame record: GPS on the frames inside the GPS record, gyro increments.
+    let (status, record) = client
+        .json("GET", &format!("/jobs/{job}/telemetry"), Value::Null)
+        .await;
+    assert_eq!(status, StatusCode::OK);
+    assert_eq!(record["source"], "gpmf");
+    assert_eq!(record["gps_samples"], 191);
+    let frames = record["frames"].as_array().expect("frames");
+    assert_eq!(frames.len(), 32);
+    assert!(frames.iter().filter(|f| f["gps"].is_object()).count() >= 30);
+
     // The track on the map.
     let (status, headers, geo) = client
         .send(
