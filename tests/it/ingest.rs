@@ -913,3 +913,76 @@ async fn gopro_clip_gets_per_frame_telemetry_telemetry_priors_a_geojson_track_an
     );
     store.close().await;
 }
+
+#[tokio::test]
+async fn finished_jobs_queue_one_webhook_event_each_on_both_backends() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for url in urls(dir.path(), "ingest_hooks").await {
+        let (store, _blobs, _state) = setup(&url, dir.path(), clock()).await;
+        let fleet = Scope::Fleet("fleet-a".into());
+        let hook = store
+            .create_webhook(&fleet, None, "http://127.0.0.1:9/x", "0123456789abcdef")
+            .await
+            .expect("webhook");
+        let other = store
+            .create_webhook(
+                &Scope::Fleet("fleet-b".into()),
+                None,
+                "http://127.0.0.1:9/y",
+                "0123456789abcdef",
+            )
+            .await
+            .expect("webhook");
+        let clip = dashpose::store::NewClip {
+            id: ClipId::new(),
+            fleet: Some("fleet-a".into()),
+            vehicle_id: None,
+            captured_at: None,
+            metadata: json!({}),
+            blob_path: "clips/x".into(),
+            frame_count: None,
+            idempotency_key: None,
+            request_sha256: None,
+        };
+        let created = store
+            .create_clip_job(&clip, json!({}), 3)
+            .await
+            .expect("clip");
+        assert_eq!(
+            store.queue_finished_job_events().await.expect("queue"),
+            0,
+            "job still queued"
+        );
+        store
+            .cancel_job(&fleet, created.job.id)
+            .await
+            .expect("cancel");
+        assert_eq!(store.queue_finished_job_events().await.expect("queue"), 1);
+        assert_eq!(
+            store.queue_finished_job_events().await.expect("queue"),
+            0,
+            "once per job"
+        );
+        let due = store
+            .take_due_deliveries(Duration::from_secs(30), 10)
+            .await
+            .expect("due");
+        assert_eq!(due.len(), 1);
+        assert_eq!(due[0].event, "job.canceled");
+        assert_eq!(due[0].webhook_id, hook.id);
+        assert!(
+            store
+                .take_due_deliveries(Duration::from_secs(30), 10)
+                .await
+                .expect("due")
+                .is_empty(),
+            "held while sent"
+        );
+        assert!(store
+            .list_deliveries(&Scope::Fleet("fleet-b".into()), other.id)
+            .await
+            .expect("log")
+            .is_empty());
+        store.close().await;
+    }
+}
