@@ -695,3 +695,66 @@ pub fn geojson(
         ],
     }))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn camm(kind: u16, fields: &[&[u8]]) -> Vec<u8> {
+        let mut out = vec![0, 0];
+        out.extend_from_slice(&kind.to_le_bytes());
+        fields.iter().for_each(|f| out.extend_from_slice(f));
+        out
+    }
+
+    #[test]
+    fn camm_gyro_and_full_gps_samples_decode_and_unknown_types_are_errors() {
+        let mut t = Telemetry::new(TelemetrySource::Camm);
+        let f = |v: f32| v.to_le_bytes().to_vec();
+        let d = |v: f64| v.to_le_bytes().to_vec();
+        camm_sample(&camm(2, &[&f(0.1), &f(-0.2), &f(0.3)]), 1.5, &mut t).unwrap();
+        assert_eq!(t.gyro.len(), 1);
+        assert!((t.gyro[0].xyz[1] + 0.2).abs() < 1e-6 && t.gyro[0].t == 1.5);
+        let gps = camm(
+            6,
+            &[
+                &d(1.0e9),
+                &3i32.to_le_bytes(),
+                &d(48.1),
+                &d(11.5),
+                &f(520.0),
+                &f(3.0),
+                &f(5.0),
+                &f(3.0),
+                &f(4.0),
+                &f(0.0),
+                &f(0.5),
+            ],
+        );
+        camm_sample(&gps, 2.0, &mut t).unwrap();
+        let g = t.gps[0];
+        assert_eq!((g.lat, g.lon, g.fix), (48.1, 11.5, Some(3)));
+        assert!((g.speed - 5.0).abs() < 1e-6, "|(3, 4)| east/north");
+        assert!(camm_sample(&camm(9, &[]), 0.0, &mut t).is_err());
+        assert!(
+            camm_sample(&camm(2, &[&f(0.1)]), 0.0, &mut t).is_err(),
+            "short sample"
+        );
+    }
+
+    #[test]
+    fn gyro_integration_recovers_a_constant_yaw_rate() {
+        // 0.5 rad/s about the camera's y axis (yaw) for 1 s at 200 Hz.
+        let gyro: Vec<ImuSample> = (0..=200)
+            .map(|k| ImuSample {
+                t: k as f64 / 200.0,
+                xyz: [0.0, 0.5, 0.0],
+            })
+            .collect();
+        let q = integrate_gyro(&gyro, 0.0, 1.0, &ImuToCamera::default()).unwrap();
+        // Camera turned by +0.5 rad about y; points map by the inverse.
+        let expected = UnitQuaternion::from_scaled_axis(Vector3::new(0.0, -0.5, 0.0));
+        assert!(q.angle_to(&expected) < 1e-9, "{q:?}");
+        assert!(integrate_gyro(&gyro, 0.5, 2.0, &ImuToCamera::default()).is_none());
+    }
+}
