@@ -228,7 +228,7 @@ pub fn read_mp4(path: &Path) -> Result<Option<Telemetry>, TelemetryError> {
 
 /// One CAMM sample (little-endian): u16 reserved, u16 type, then the type's fields. Types read:
 /// 2 gyro (3 f32 rad/s), 3 accelerometer (3 f32 m/s²), 5 minimal GPS (3 f64 lat, lon, alt),
-/// 6 full GPS (f64 time, i32 fix, f64 lat, f64 lon, f32 alt, f32 h/v accuracy, f32 ENU
+/// 6 full GPS (f64 time, i32 fix, f64 lat, f64 lon, f32 alt, f32 h and v accuracy, f32 ENU
 /// velocity, f32 speed accuracy). Others (angle axis, exposure, position, magnetometer) are
 /// skipped silently: they are valid CAMM, just not used.
 pub fn camm_sample(bytes: &[u8], t: f64, out: &mut Telemetry) -> Result<(), TelemetryError> {
@@ -273,7 +273,7 @@ pub fn camm_sample(bytes: &[u8], t: f64, out: &mut Telemetry) -> Result<(), Tele
         6 => {
             let fix_b = bytes.get(12..16).ok_or_else(short)?;
             let fix = i32::from_le_bytes([fix_b[0], fix_b[1], fix_b[2], fix_b[3]]);
-            let (ve, vn) = (f32_at(40)?, f32_at(44)?);
+            let (ve, vn) = (f32_at(44)?, f32_at(48)?);
             out.gps.push(GpsSample {
                 t,
                 lat: f64_at(16)?,
