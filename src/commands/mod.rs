@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand};
 
 mod estimate;
 mod eval;
+mod harvest;
 mod keys;
 mod migrate;
 mod openapi;
@@ -37,6 +38,8 @@ pub enum Command {
     Relpose(relpose::Args),
     /// Evaluate a pipeline mode on a sequence with ground truth (AUC@5/10/20).
     Eval(eval::Args),
+    /// Write the hypothesis scorer's training rows for a sequence (training/scorer).
+    Harvest(harvest::Args),
     /// Estimate the relative pose of one pair of images.
     Estimate(estimate::Args),
     /// Render a synthetic dashcam sequence with exact ground truth.
@@ -58,6 +61,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Relpose(args) => relpose::run(args),
         Command::Eval(args) => eval::run(args),
+        Command::Harvest(args) => harvest::run(args),
         Command::Estimate(args) => estimate::run(args),
         Command::Synth(args) => synth::run(args),
         Command::Serve(args) => serve::run(args),

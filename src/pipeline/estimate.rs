@@ -8,6 +8,7 @@ use nalgebra::Point2;
 
 use super::features::Features;
 use super::matching::{adaptive_band_px, match_guided, match_mutual_nearest, Match};
+use super::scorer::{self, ScoredInputs, ScorerSlot};
 use super::timings::StageTimings;
 use super::PipelineConfig;
 use crate::geometry::{
@@ -29,7 +30,7 @@ pub struct PairEstimate {
     /// One flag per match: inlier of the returned pose.
     pub inliers: Vec<bool>,
     pub num_inliers: usize,
-    /// In [0, 1]; inlier ratio until the learned scorer supplies its own confidence.
+    /// In [0, 1]: the scorer's predicted label of its pick when it ran, else the inlier ratio.
     pub confidence: f64,
     pub failure: Option<String>,
     pub timings: StageTimings,
@@ -44,6 +45,21 @@ pub fn estimate_pair(
     k_a: &Intrinsics,
     k_b: &Intrinsics,
     prior: Option<&RelativePose>,
+) -> PairEstimate {
+    estimate_pair_with(config, a, b, k_a, k_b, prior, None)
+}
+
+/// [`estimate_pair`] with the prior-aware scorer (`scorer.rs`): given a scorer and a prior, the
+/// pose comes from the paper's top-100 hypotheses picked by `config.batch_pick` and the pair's
+/// confidence is the scorer's; without either, plain RANSAC as in [`estimate_pair`].
+pub fn estimate_pair_with(
+    config: &PipelineConfig,
+    a: &Features,
+    b: &Features,
+    k_a: &Intrinsics,
+    k_b: &Intrinsics,
+    prior: Option<&RelativePose>,
+    scorer: Option<ScorerSlot<'_>>,
 ) -> PairEstimate {
     let mut out = PairEstimate::default();
     out.matches = out
@@ -68,17 +84,34 @@ pub fn estimate_pair(
             )
         })
         .unzip();
-    let report = out.timings.time("ransac", || {
-        estimate_relative_pose(&points_a, &points_b, k_a, k_b, &config.ransac)
+    let matches = &out.matches;
+    let report = out.timings.time("ransac", || match (scorer, prior) {
+        (Some(ScorerSlot(session)), Some(prior)) => {
+            let inputs = ScoredInputs {
+                a,
+                b,
+                matches,
+                prior,
+                pick: config.batch_pick,
+                seed: config.ransac.seed,
+            };
+            scorer::estimate_scored(session, &points_a, &points_b, k_a, k_b, &inputs)
+                .map(|s| (s.report, s.confidence))
+                .map_err(|e| e.to_string())
+        }
+        _ => estimate_relative_pose(&points_a, &points_b, k_a, k_b, &config.ransac)
+            .map(|r| (r, None))
+            .map_err(|e| e.to_string()),
     });
     match report {
-        Ok(report) if report.num_inliers >= MIN_INLIERS => {
+        Ok((report, confidence)) if report.num_inliers >= MIN_INLIERS => {
             out.pose = Some(report.pose);
             out.num_inliers = report.num_inliers;
-            out.confidence = report.num_inliers as f64 / out.matches.len().max(1) as f64;
+            out.confidence =
+                confidence.unwrap_or(report.num_inliers as f64 / out.matches.len().max(1) as f64);
             out.inliers = report.inliers;
         }
-        Ok(report) => {
+        Ok((report, _)) => {
             out.num_inliers = report.num_inliers;
             out.failure = Some(format!(
                 "only {} inliers among {} matches (need {MIN_INLIERS})",
@@ -86,7 +119,7 @@ pub fn estimate_pair(
                 out.matches.len()
             ));
         }
-        Err(err) => out.failure = Some(err.to_string()),
+        Err(err) => out.failure = Some(err),
     }
     out
 }

@@ -21,6 +21,7 @@ pub mod learned;
 pub mod matching;
 pub mod onnx;
 pub mod prior;
+pub mod scorer;
 pub mod sift;
 pub mod timings;
 
@@ -191,6 +192,8 @@ pub struct PipelineConfig {
     pub ransac: RansacOptions,
     /// Compute the motion prior even when the mode does not need it (reported with the pair).
     pub prior: bool,
+    /// How the prior-scorer mode picks from its top-100 batch (`scorer.rs`; learned by default).
+    pub batch_pick: scorer::BatchPick,
 }
 
 impl Default for PipelineConfig {
@@ -202,6 +205,7 @@ impl Default for PipelineConfig {
             matching: MatchOptions::default(),
             ransac: RansacOptions::default(),
             prior: true,
+            batch_pick: scorer::BatchPick::default(),
         }
     }
 }
@@ -229,13 +233,15 @@ pub struct Pipeline {
     /// `None` in the regressor mode, which matches nothing.
     extractor: Option<Box<dyn FeatureExtractor>>,
     prior: Option<prior::MotionPrior>,
+    /// The hypothesis scorer's session (prior-scorer mode).
+    scorer: Option<scorer::HypothesisScorer>,
 }
 
 impl Pipeline {
     /// Builds the stages the config asks for; a stage that does not exist yet is an error.
     pub fn new(config: PipelineConfig) -> Result<Self, PipelineError> {
         match config.mode {
-            Mode::Ransac | Mode::Regressor => {}
+            Mode::Ransac | Mode::Regressor | Mode::PriorScorer => {}
             other => {
                 return Err(PipelineError::ModeUnavailable {
                     mode: other.to_string(),
@@ -251,10 +257,18 @@ impl Pipeline {
             true => Some(prior::MotionPrior::new()?),
             false => None,
         };
+        let scorer = match (config.mode, config.batch_pick) {
+            (Mode::PriorScorer, scorer::BatchPick::Learned) => {
+                Some(scorer::HypothesisScorer::new()?)
+            }
+            // Non-learned picks still take the scorer's path (same top-100 batch) without a session.
+            _ => None,
+        };
         Ok(Self {
             config,
             extractor,
             prior,
+            scorer,
         })
     }
 
@@ -306,6 +320,15 @@ impl Pipeline {
         };
         let mut out = match self.config.mode {
             Mode::Regressor => PairEstimate::default(),
+            Mode::PriorScorer => estimate::estimate_pair_with(
+                &self.config,
+                a,
+                b,
+                k_a,
+                k_b,
+                prior_pose.as_ref(),
+                Some(scorer::ScorerSlot(self.scorer.as_mut())),
+            ),
             _ => estimate::estimate_pair(&self.config, a, b, k_a, k_b, prior_pose.as_ref()),
         };
         match prior {
