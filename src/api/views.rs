@@ -173,8 +173,12 @@ pub struct PairPoseView {
     pub pose: Option<PoseView>,
     /// The regressor's motion prior; null until a regressor exists.
     pub prior: Option<PoseView>,
-    /// In [0, 1].
+    /// In [0, 1]: the hypothesis scorer's predicted quality of the pose when it ran, else the
+    /// inlier ratio.
     pub confidence: f64,
+    /// `confidence` below `domain::spec::LOW_CONFIDENCE_BELOW` (0.5): treat the pose with
+    /// suspicion. Derived when the pair is read, never stored.
+    pub low_confidence: bool,
     pub num_inliers: u32,
     pub num_matches: u32,
     /// Why no pose was found.
@@ -195,6 +199,7 @@ impl PairPoseView {
             pose: record.pose.as_ref().map(PoseView::new),
             prior: record.prior.as_ref().map(PoseView::new),
             confidence: record.confidence,
+            low_confidence: record.is_low_confidence(),
             num_inliers: record.num_inliers,
             num_matches: record.num_matches,
             failure: record.failure.clone(),

@@ -1,4 +1,5 @@
-//! `dashpose eval --sequence DIR [--pairs FILE] [--mode MODE] [--features KIND] [--limit N] [--json]`:
+//! `dashpose eval --sequence DIR [--pairs FILE] [--mode MODE] [--features KIND] [--limit N]
+//! [--batch-pick learned|msac|inliers] [--json]`:
 //! the paper's AUC@5/10/20 table for one pipeline mode on a sequence with ground truth.
 
 use std::path::PathBuf;
@@ -7,6 +8,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 
 use crate::eval::{evaluate, format_table, EvalOptions};
+use crate::pipeline::scorer::BatchPick;
 use crate::pipeline::{FeatureKind, Mode, PipelineConfig};
 
 #[derive(Debug, clap::Args)]
@@ -35,6 +37,10 @@ pub struct Args {
     /// Re-match inside the motion prior's epipolar band (implies the prior).
     #[arg(long)]
     guided: bool,
+    /// How prior-scorer picks from its top-100 batch: learned (the scorer), msac or inliers
+    /// (the same batch scored classically, to isolate the network's gain).
+    #[arg(long, default_value = "learned")]
+    batch_pick: String,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     json: bool,
@@ -48,6 +54,13 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         ..PipelineConfig::default()
     };
     config.matching.guided = args.guided;
+    config.batch_pick = BatchPick::parse(&args.batch_pick).with_context(|| {
+        format!(
+            "unknown --batch-pick `{}` (expected one of: {})",
+            args.batch_pick,
+            BatchPick::NAMES
+        )
+    })?;
     config.ransac.seed = args.seed;
     let options = EvalOptions {
         sequence: args.sequence,

@@ -353,6 +353,7 @@ mod tests {
             pose: Some(PoseView::new(&pose)),
             prior: None,
             confidence,
+            low_confidence: confidence < crate::domain::spec::LOW_CONFIDENCE_BELOW,
             num_inliers: 10,
             num_matches: 20,
             failure: None,

@@ -194,6 +194,12 @@ impl PoseRecord {
     }
 }
 
+/// Served pairs whose confidence is below this are flagged `low_confidence` (at read time, never
+/// stored). With the hypothesis scorer the confidence is its predicted label (1 at 0°, 0 at 20°
+/// mean R/t error), so 0.5 means an expected error of about 10°; in inlier-count modes it is the
+/// inlier ratio, and half the matches disagreeing with the pose is as suspicious.
+pub const LOW_CONFIDENCE_BELOW: f64 = 0.5;
+
 /// The stored result of one pair (`pair_results.result`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PairRecord {
@@ -208,6 +214,13 @@ pub struct PairRecord {
     pub failure: Option<String>,
     /// Stage milliseconds of this pair.
     pub timings: Vec<(String, f64)>,
+}
+
+impl PairRecord {
+    /// `confidence` below [`LOW_CONFIDENCE_BELOW`] (NaN included).
+    pub fn is_low_confidence(&self) -> bool {
+        self.confidence.is_nan() || self.confidence < LOW_CONFIDENCE_BELOW
+    }
 }
 
 /// Keypoints, matches and inlier flags of one pair (`pair_results.matches`).
@@ -255,6 +268,24 @@ pub struct MetricsRecord {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn low_confidence_flags_nan_and_values_below_the_threshold() {
+        let mut r = PairRecord {
+            pose: None,
+            prior: None,
+            confidence: LOW_CONFIDENCE_BELOW,
+            num_inliers: 0,
+            num_matches: 0,
+            failure: None,
+            timings: Vec::new(),
+        };
+        assert!(!r.is_low_confidence());
+        r.confidence = LOW_CONFIDENCE_BELOW - 1e-9;
+        assert!(r.is_low_confidence());
+        r.confidence = f64::NAN;
+        assert!(r.is_low_confidence());
+    }
 
     #[test]
     fn gap_policy_pairs_every_stride_with_each_gap_inside_the_clip() {

@@ -59,6 +59,8 @@ pub struct PairOutcome {
     pub prior_trans_err_deg: Option<f64>,
     pub matches: usize,
     pub inliers: usize,
+    /// The pair's confidence (scorer's predicted label in prior-scorer mode, else inlier ratio).
+    pub confidence: f64,
     pub failure: Option<String>,
     /// Milliseconds per stage for this pair; `features` counts both frames' extraction.
     pub ms: HashMap<String, f64>,
@@ -185,6 +187,7 @@ pub fn evaluate(
             prior_trans_err_deg: prior_error.map(|e| e.translation_deg),
             matches: estimate.matches.len(),
             inliers: estimate.num_inliers,
+            confidence: estimate.confidence,
             failure: estimate.failure.clone(),
             ms,
         });
@@ -340,6 +343,7 @@ mod tests {
             prior_trans_err_deg: err.map(|e| e * 2.0),
             matches: 0,
             inliers: 0,
+            confidence: 0.0,
             failure: err.is_none().then(|| "no pose".into()),
             ms: [("total".to_string(), total)].into_iter().collect(),
         }

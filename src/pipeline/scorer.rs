@@ -46,16 +46,7 @@ pub const SEEDS: usize = 6;
 /// Squared Sampson distances of the seeds under the prior are capped here (px²): a seed at an
 /// epipole is infinitely far, and the network's `log1p` input must stay finite.
 pub const PRIOR_DISTANCE_CAP_PX2: f32 = 1.0e6;
-/// Served pairs whose confidence is below this are flagged `low_confidence`. For the scorer the
-/// confidence is the network's predicted label (1 at 0°, 0 at 20° mean R/t error), so 0.5 means an
-/// expected error of about 10°; for inlier-count modes it is the inlier ratio.
-pub const LOW_CONFIDENCE_BELOW: f64 = 0.5;
 const OUTPUT_NAMES: [&str; 1] = ["logits"];
-
-/// Whether a pair's confidence is low enough to flag (computed at read time, never stored).
-pub fn is_low_confidence(confidence: f64) -> bool {
-    confidence.is_nan() || confidence < LOW_CONFIDENCE_BELOW
-}
 
 /// The scorer model this process uses: `$DASHPOSE_SCORER_MODEL`, else the committed file.
 pub fn default_model_path() -> PathBuf {
@@ -364,7 +355,8 @@ pub struct ScoredReport {
     pub report: RansacReport,
     /// Index of the pick in `report.top_hypotheses`.
     pub picked: usize,
-    /// The network's predicted label of the pick (sigmoid of its logit), learned pick only.
+    /// The network's predicted label of the pick (sigmoid of its logit), learned pick only; served
+    /// pairs below `domain::spec::LOW_CONFIDENCE_BELOW` are flagged.
     pub confidence: Option<f64>,
 }
 
@@ -514,12 +506,5 @@ mod tests {
         assert!(out
             .iter()
             .all(|d| d.is_finite() && *d <= PRIOR_DISTANCE_CAP_PX2));
-    }
-
-    #[test]
-    fn low_confidence_flags_nan_and_values_below_the_threshold() {
-        assert!(is_low_confidence(f64::NAN));
-        assert!(is_low_confidence(LOW_CONFIDENCE_BELOW - 1e-9));
-        assert!(!is_low_confidence(LOW_CONFIDENCE_BELOW));
     }
 }

@@ -8,6 +8,7 @@ mod eval;
 mod fuzz;
 mod learned;
 mod regressor;
+mod scorer;
 mod store;
 mod support;
 mod synth;

@@ -63,6 +63,10 @@ def load(prefix):
             "inliers": block[:, width + 12],
             "matches": p["matches"],
             "prior_err": max(prior_rot, prior_trans),
+            # Distance of each hypothesis to the prior (max of rotation and direction angles): the
+            # non-learned "nearest to the prior" pick of train.py's validation.
+            "to_prior": np.maximum(rotation_error_deg(r, prior[:, :3]),
+                                   translation_error_deg(t, prior[:, 3])),
         })
     return pairs
 

@@ -8,7 +8,8 @@ from --lr to 1e-5 (the paper anneals 1e-4 → 1e-5; the CPU budget here is minut
 is higher, see models/scorer.md). Pairs whose batch has fewer than 100 hypotheses are dropped
 from training (SetNorm statistics are per pair; all 100 rows must be real). Validation on
 held-out trajectories every --val-every steps: AUC@5/10/20 of the picked hypothesis (before
-refinement) against the inlier-count pick and the best hypothesis in the batch (the oracle);
+refinement) against the inlier-count pick, the hypothesis nearest to the prior (a non-learned
+use of the prior) and the best hypothesis in the batch (the oracle);
 `best.pt` keeps the highest validation AUC@10 of the pick.
 """
 
@@ -37,15 +38,17 @@ def stack(pairs):
 def evaluate(net, pairs):
     """AUCs of the pick, the inlier-count pick and the oracle over the protocol's max error."""
     net.eval()
-    picks, first, oracle = [], [], []
+    picks, first, oracle, near = [], [], [], []
     with torch.no_grad():
         for p in pairs:
             logits = net(torch.from_numpy(p["feats"])[None])[0].numpy()
             picks.append(p["max_err"][int(np.argmax(logits))])
             first.append(p["max_err"][0])
             oracle.append(p["max_err"].min())
+            near.append(p["max_err"][int(np.argmin(p["to_prior"]))])
     net.train()
-    return {"scorer": pose_auc(picks), "inliers": pose_auc(first), "oracle": pose_auc(oracle)}
+    return {"scorer": pose_auc(picks), "inliers": pose_auc(first),
+            "nearest_prior": pose_auc(near), "oracle": pose_auc(oracle)}
 
 
 def main():
