@@ -167,6 +167,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         "feature_width": width,
         "cdf_bins": scorer::CDF_BINS,
         "seeds": scorer::SEEDS,
+        "prior_pose_features": scorer::PRIOR_POSE_FEATURES,
         "pose_floats": POSE_FLOATS,
         "hypotheses": scorer::HYPOTHESES,
         "top": scorer::TOP_HYPOTHESES,

@@ -5,7 +5,8 @@
 //!
 //! ```text
 //! matches ─► Correspondences ─► ransac(six-point, inlier count, top 100) ──► batch
-//! batch ─► per hypothesis: inlier CDF (64) │ prior Sampson of the 6 seeds (6) │ seed descriptors (D)
+//! batch ─► per hypothesis: inlier CDF (64) │ prior Sampson of the 6 seeds (6) + pose-to-prior
+//!          angles (2) │ seed descriptors (D)
 //!       ─► scorer.onnx (normalised across the batch) ─► logits ─► argmax ─► LO + polish ─► pose
 //! ```
 //!
@@ -43,6 +44,10 @@ pub const TOP_HYPOTHESES: usize = 100;
 pub const CDF_BINS: usize = 64;
 /// Correspondences of one six-point sample.
 pub const SEEDS: usize = 6;
+/// The hypothesis's own agreement with the prior: rotation and translation-direction angles
+/// between the two poses, in degrees (an addition to the paper's seed distances, see
+/// `models/scorer.md`: the seeds' distances alone left the net below "nearest to the prior").
+pub const PRIOR_POSE_FEATURES: usize = 2;
 /// Squared Sampson distances of the seeds under the prior are capped here (px²): a seed at an
 /// epipole is infinitely far, and the network's `log1p` input must stay finite.
 pub const PRIOR_DISTANCE_CAP_PX2: f32 = 1.0e6;
@@ -163,9 +168,9 @@ impl MatchDescriptors {
     }
 }
 
-/// Width of one feature row: CDF, prior distances, mean seed descriptor.
+/// Width of one feature row: CDF, prior distances, pose-to-prior angles, mean seed descriptor.
 pub fn feature_width(descriptor_dim: usize) -> usize {
-    CDF_BINS + SEEDS + descriptor_dim
+    CDF_BINS + SEEDS + PRIOR_POSE_FEATURES + descriptor_dim
 }
 
 /// Builds the network's input rows (`batch.len()` rows of [`feature_width`] floats) into reused
@@ -177,16 +182,21 @@ pub struct FeatureBuilder {
 }
 
 impl FeatureBuilder {
-    /// One row per hypothesis: `[b_1..b_64 | sorted prior d² of the 6 seeds | mean over the seeds
-    /// of |d_a - d_b|]`. Residuals use the estimator's own cheirality gate (as the inlier count
+    /// One row per hypothesis: `[b_1..b_64 | sorted prior d² of the 6 seeds | rotation and
+    /// translation angle (deg) to the prior | mean over the seeds of |d_a - d_b|]`. Residuals use the estimator's own cheirality gate (as the inlier count
     /// that ranked the batch).
     pub fn fill(
         &mut self,
         data: &Correspondences,
         batch: &[Hypothesis<EssentialModel>],
         descriptors: &MatchDescriptors,
-        prior_f: &Matrix3<f64>,
+        prior: &RelativePose,
     ) {
+        let prior_f = fundamental_from_essential(
+            &prior.essential(),
+            data.intrinsics().0,
+            data.intrinsics().1,
+        );
         let width = feature_width(descriptors.dim);
         self.rows.clear();
         self.rows.resize(batch.len() * width, 0.0);
@@ -199,9 +209,13 @@ impl FeatureBuilder {
         for (h, row) in batch.iter().zip(self.rows.chunks_exact_mut(width)) {
             estimator.residuals_sq(&h.model, &mut self.residuals);
             let (cdf, rest) = row.split_at_mut(CDF_BINS);
-            let (prior, desc) = rest.split_at_mut(SEEDS);
+            let (seeds, rest) = rest.split_at_mut(SEEDS);
+            let (agreement, desc) = rest.split_at_mut(PRIOR_POSE_FEATURES);
             inlier_cdf(&self.residuals, cdf);
-            prior_seed_distances(data, prior_f, &h.sample, prior);
+            prior_seed_distances(data, &prior_f, &h.sample, seeds);
+            let e = h.model.pose.error_against(prior);
+            agreement[0] = e.rotation_deg as f32;
+            agreement[1] = e.translation_deg as f32;
             let scale = 1.0 / h.sample.len().max(1) as f32;
             for &i in &h.sample {
                 for (o, v) in desc.iter_mut().zip(descriptors.row(i)) {
@@ -280,7 +294,7 @@ pub struct BatchConsensus<'a> {
     scorer: Option<&'a mut HypothesisScorer>,
     data: &'a Correspondences,
     descriptors: &'a MatchDescriptors,
-    prior_f: Matrix3<f64>,
+    prior: RelativePose,
     pub picked: Option<usize>,
     pub logit: Option<f32>,
     pub error: Option<ScorerError>,
@@ -302,7 +316,7 @@ impl Consensus<EssentialModel> for BatchConsensus<'_> {
             (BatchPick::Learned, Some(scorer)) => {
                 scorer
                     .features
-                    .fill(self.data, batch, self.descriptors, &self.prior_f);
+                    .fill(self.data, batch, self.descriptors, &self.prior);
                 let width = feature_width(self.descriptors.dim);
                 match scorer.logits(batch.len(), width) {
                     Ok(logits) => {
@@ -390,7 +404,7 @@ pub fn estimate_scored(
         scorer,
         data: &data,
         descriptors: &descriptors,
-        prior_f: fundamental_from_essential(&inputs.prior.essential(), k_a, k_b),
+        prior: *inputs.prior,
         picked: None,
         logit: None,
         error: None,
@@ -432,8 +446,7 @@ pub fn harvest_batch(
     options.local_optimization = false;
     let report = estimate_relative_pose_with(&data, &options, &mut InlierCount)?;
     let mut builder = FeatureBuilder::default();
-    let prior_f = fundamental_from_essential(&inputs.prior.essential(), k_a, k_b);
-    builder.fill(&data, &report.top_hypotheses, &descriptors, &prior_f);
+    builder.fill(&data, &report.top_hypotheses, &descriptors, inputs.prior);
     Ok(HarvestedBatch {
         width: feature_width(descriptors.dim),
         rows: builder.rows,

@@ -1,7 +1,10 @@
 """Loads the rows `dashpose harvest` writes (see src/commands/harvest.rs) and computes the labels.
 
 Per pair: `feats` (H, W) float32, the scorer's input rows exactly as Rust builds them
-(src/pipeline/scorer.rs::FeatureBuilder); `err` (H,) the hypothesis's pose error against the
+(src/pipeline/scorer.rs::FeatureBuilder): [64 CDF | 6 seed d² under the prior | 2 angles (deg)
+between the hypothesis and the prior | D descriptor]. Files harvested before the two angles
+existed (no `prior_pose_features` in the JSON) get them computed here from the stored poses, with
+the formulas of `RelativePose::error_against`; `err` (H,) the hypothesis's pose error against the
 ground truth, mean of the rotation angle and the translation-direction angle (degrees, the
 paper's label input); `max_err` (H,) the protocol's max of the two (what AUC uses); `inliers` (H,).
 
@@ -52,11 +55,16 @@ def load(prefix):
         t = block[:, width + 9: width + 12].astype(np.float64)
         rot = rotation_error_deg(r, gt[:, :3])
         trans = translation_error_deg(t, gt[:, 3])
+        feats = block[:, :width]
+        if meta.get("prior_pose_features", 0) == 0:
+            agree = np.stack([rotation_error_deg(r, prior[:, :3]),
+                              translation_error_deg(t, prior[:, 3])], axis=1).astype(np.float32)
+            feats = np.concatenate([feats[:, :70], agree, feats[:, 70:]], axis=1)
         prior_rot = rotation_error_deg(prior[None, :, :3], gt[:, :3])[0]
         prior_trans = translation_error_deg(prior[None, :, 3], gt[:, 3])[0]
         pairs.append({
             "name": f"{p['name_a']} {p['name_b']}",
-            "feats": np.ascontiguousarray(block[:, :width]),
+            "feats": np.ascontiguousarray(feats),
             "err": 0.5 * (rot + trans),
             "max_err": np.maximum(rot, trans),
             "label": label_from_errors(rot, trans).astype(np.float32),

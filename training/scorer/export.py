@@ -2,7 +2,7 @@
 
   cd training && PYTHONPATH=. python -m scorer.export --ckpt runs/scorer/run/best.pt --out ../models/scorer.onnx
 
-Interface: input `rows` (P, H, 70 + D) float32 with dynamic P and H (Rust passes P = 1 and the
+Interface: input `rows` (P, H, 72 + D) float32 with dynamic P and H (Rust passes P = 1 and the
 batch's H ≤ 100); output `logits` (P, H). The max abs difference to torch on a random batch is
 written to `export.json` beside the checkpoint.
 """
@@ -26,7 +26,7 @@ def main():
     net = Scorer(ck["desc_dim"], ck["use_prior"], ck["use_desc"])
     net.load_state_dict(ck["net"])
     net.eval()
-    width = 70 + ck["desc_dim"]
+    width = 72 + ck["desc_dim"]
     example = torch.rand(1, 100, width)
     torch.onnx.export(
         net, (example,), a.out, input_names=["rows"], output_names=["logits"],
@@ -43,7 +43,7 @@ def main():
     sess = ort.InferenceSession(a.out, providers=["CPUExecutionProvider"])
     diffs = {}
     for h in (100, 37):
-        x = torch.rand(1, h, width) * torch.tensor([1.0] * 64 + [50.0] * 6 + [0.2] * (width - 70))
+        x = torch.rand(1, h, width) * torch.tensor([1.0] * 64 + [50.0] * 6 + [30.0] * 2 + [0.2] * (width - 72))
         ref = net(x).detach().numpy()
         got = sess.run(["logits"], {"rows": x.numpy()})[0]
         diffs[str(h)] = float(np.abs(ref - got).max())

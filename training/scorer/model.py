@@ -1,13 +1,14 @@
 """The prior-aware hypothesis scorer (paper III-C; sizes from ../shared/DESIGN.md step 4).
 
 Input `rows` (P, H, W): per pair P, H hypotheses (the top 100 by inlier count), each row
-`[b_1..b_64 | 6 sorted squared Sampson distances (px²) of the seeds under the prior | D-dim mean
-of |d_a - d_b| over the seeds]` (W = 70 + D). Output `logits` (P, H); the pick is the argmax,
+`[b_1..b_64 | 6 sorted squared Sampson distances (px²) of the seeds under the prior | rotation
+and translation-direction angle (deg) between the hypothesis and the prior | D-dim mean of
+|d_a - d_b| over the seeds]` (W = 72 + D). Output `logits` (P, H); the pick is the argmax,
 the confidence sigmoid(logit) (trained against the label of data.py).
 
 Branches (Linear → SetNorm → ReLU each):
   inlier CDF  64 → 64 → 64 → 128 → 128
-  prior       log1p(d²) 6 → 16 → 32 → 64
+  prior       [log1p(d²) (6), angles / 10° (2)] 8 → 16 → 32 → 64 (the paper: the 6 distances)
   descriptor  D → 512 → 256 → 128 → 64
   head        concat 320 → 256 → 256 → 128 → 64 → 32 → 16 → 1
 SetNorm is the paper's "batch normalisation across the 100 hypotheses": each feature is
@@ -21,6 +22,8 @@ from torch import nn
 
 CDF_BINS = 64
 SEEDS = 6
+PRIOR_POSE = 2
+ANGLE_SCALE_DEG = 10.0
 INLIER_SIZES = (64, 64, 128, 128)
 PRIOR_SIZES = (16, 32, 64)
 DESC_SIZES = (512, 256, 128, 64)
@@ -55,7 +58,7 @@ class Scorer(nn.Module):
         self.inlier = mlp((CDF_BINS,) + INLIER_SIZES)
         width = INLIER_SIZES[-1]
         if use_prior:
-            self.prior = mlp((SEEDS,) + PRIOR_SIZES)
+            self.prior = mlp((SEEDS + PRIOR_POSE,) + PRIOR_SIZES)
             width += PRIOR_SIZES[-1]
         if use_desc:
             self.desc = mlp((desc_dim,) + DESC_SIZES)
@@ -66,10 +69,11 @@ class Scorer(nn.Module):
         cdf = rows[..., :CDF_BINS]
         parts = [self.inlier(cdf)]
         if self.use_prior:
-            prior = torch.log1p(rows[..., CDF_BINS: CDF_BINS + SEEDS].clamp(min=0.0))
-            parts.append(self.prior(prior))
+            seeds = torch.log1p(rows[..., CDF_BINS: CDF_BINS + SEEDS].clamp(min=0.0))
+            angles = rows[..., CDF_BINS + SEEDS: CDF_BINS + SEEDS + PRIOR_POSE] / ANGLE_SCALE_DEG
+            parts.append(self.prior(torch.cat([seeds, angles], dim=-1)))
         if self.use_desc:
-            parts.append(self.desc(rows[..., CDF_BINS + SEEDS:]))
+            parts.append(self.desc(rows[..., CDF_BINS + SEEDS + PRIOR_POSE:]))
         return self.head(torch.cat(parts, dim=-1)).squeeze(-1)
 
 

@@ -73,7 +73,7 @@ def main():
     train_pairs = [p for f in a.train for p in load(f)]
     val_pairs = [p for f in a.val for p in load(f)]
     keep, x, y = stack(train_pairs)
-    desc_dim = x.shape[-1] - 70
+    desc_dim = x.shape[-1] - 72
     net = Scorer(desc_dim, use_prior=not a.no_prior, use_desc=not a.no_desc)
     opt = torch.optim.Adam(net.parameters(), lr=a.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, a.steps, eta_min=LR_END)
