@@ -10,8 +10,9 @@
 #   the same top-100 batch picked by MSAC and by inlier count, with the same refinement (so the
 #   gain is the network's, not the refinement's)
 #   peer: OpenCV SIFT + MAGSAC++, SIFT + PoseLib
-# usage: bench/scorer_vs_peer.sh [SYNTH_SEQ_DIR...]
-#        (default: training/runs/regressor-data/seq/1[1-5] of the main checkout)
+# usage: [SYNTH_LIMIT=N] bench/scorer_vs_peer.sh [SYNTH_SEQ_DIR...]
+#        (default: training/runs/regressor-data/seq/1[1-5]; SYNTH_LIMIT keeps the first N pairs of
+#        each synthetic sequence, for dashpose and the peer alike; KITTI always runs all 378)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source bench/common.sh
@@ -20,18 +21,23 @@ seqs=("$shared/kitti_odom_06_f000-050" "$out/kitti06_degraded")
 if [ $# -gt 0 ]; then seqs+=("$@"); else seqs+=(training/runs/regressor-data/seq/1[1-5]); fi
 echo "| sequence | method | AUC@5 | AUC@10 | AUC@20 | median err (deg) | low-confidence pairs (their median err) | median ms/pair: estimator / total |"
 echo "| --- | --- | --- | --- | --- | --- | --- | --- |"
-for seq in "${seqs[@]}"; do
+for i in "${!seqs[@]}"; do
+  seq=${seqs[$i]}
+  limit=0
+  [ "$i" -ge 2 ] && limit=${SYNTH_LIMIT:-0}
   tag=$(echo "$seq" | tr '/' '_')
-  $bin eval --sequence "$seq" --mode ransac --json > "$out/s_ransac_$tag.json"
+  $bin eval --sequence "$seq" --mode ransac --limit $limit --json > "$out/s_ransac_$tag.json"
   for pick in learned msac inliers; do
-    $bin eval --sequence "$seq" --mode prior-scorer --batch-pick $pick --json > "$out/s_${pick}_$tag.json"
+    $bin eval --sequence "$seq" --mode prior-scorer --batch-pick $pick --limit $limit --json > "$out/s_${pick}_$tag.json"
   done
-  $py ../shared/bench/peer_relpose.py "$seq" --methods sift+opencv_MAGSAC,sift+poselib > "$out/s_peer_$tag.json"
+  peer_limit=()
+  [ "$limit" -gt 0 ] && peer_limit=(--limit "$limit")
+  $py ../shared/bench/peer_relpose.py "$seq" "${peer_limit[@]}" --methods sift+opencv_MAGSAC,sift+poselib > "$out/s_peer_$tag.json"
   $py - "$seq" "$out" "$tag" <<'PY'
 import json, sys
 import numpy as np
 seq, out, tag = sys.argv[1:]
-name = seq.rstrip("/").split("/")[-1]
+name = seq.rstrip("/").split("/")[-1] + f" ({len(json.load(open(f'{out}/s_ransac_{tag}.json'))['per_pair'])})"
 def fmt(v, digits=3):
     return "-" if v is None else f"{v:.{digits}f}"
 def load(kind):
