@@ -47,6 +47,9 @@ fn scorer_pick_beats_the_inlier_count_pick_of_the_same_batch_on_an_unseen_drive(
     let pairs = learned["per_pair"].as_array().expect("per_pair");
     assert!(pairs.len() > 100, "{} pairs", pairs.len());
     assert!(learned["ms_per_pair"]["ransac"].as_f64().unwrap() > 0.0);
+    // Measured (release build, this drive, seed 0): AUC@10 0.870 learned vs 0.582 inlier count
+    // (279 pairs). The margin is a sixth of that gap: room for RANSAC/ONNX rounding differences
+    // across builds, while a network that degenerates to the inlier-count choice (+0) fails.
     const MARGIN_AUC10: f64 = 0.05;
     let (l10, i10) = (auc(&learned, "auc10"), auc(&inliers, "auc10"));
     assert!(
@@ -73,6 +76,10 @@ fn scorer_pick_beats_the_inlier_count_pick_of_the_same_batch_on_an_unseen_drive(
         v[v.len() / 2]
     };
     assert!(!confident.is_empty(), "no pair reached confidence 0.5");
+    // Measured: all 279 pairs confident, median error 0.81°; 2° is the scorer's label scale
+    // (1 at 0°, 0.5 at 10°) telling "trusted" from "good": trusted pairs must be good.
+    let mc = median(confident.clone());
+    assert!(mc < 2.0, "median error of confident pairs {mc:.2}°");
     if !flagged.is_empty() {
         let (mc, mf) = (median(confident.clone()), median(flagged.clone()));
         assert!(
