@@ -1,4 +1,5 @@
-//! `dashpose eval --sequence DIR [--pairs FILE] [--mode MODE] [--features KIND] [--limit N] [--json]`:
+//! `dashpose eval --sequence DIR [--pairs FILE] [--mode MODE] [--features KIND] [--limit N]
+//! [--batch-pick learned|msac|inliers] [--json]`:
 //! the paper's AUC@5/10/20 table for one pipeline mode on a sequence with ground truth.
 
 use std::path::PathBuf;
@@ -8,6 +9,7 @@ use anyhow::Context;
 
 use crate::eval::{evaluate, format_table, EvalOptions};
 use crate::pipeline::matcher::MATCHER_KEYPOINTS;
+use crate::pipeline::scorer::BatchPick;
 use crate::pipeline::{FeatureKind, MatcherKind, Mode, PipelineConfig, DEFAULT_MAX_KEYPOINTS};
 
 #[derive(Debug, clap::Args)]
@@ -44,6 +46,10 @@ pub struct Args {
     /// sized for it; 4000 for mnn).
     #[arg(long)]
     max_keypoints: Option<usize>,
+    /// How prior-scorer picks from its top-100 batch: learned (the scorer), msac or inliers
+    /// (the same batch scored classically, to isolate the network's gain).
+    #[arg(long, default_value = "learned")]
+    batch_pick: String,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     json: bool,
@@ -64,6 +70,13 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         ..PipelineConfig::default()
     };
     config.matching.guided = args.guided;
+    config.batch_pick = BatchPick::parse(&args.batch_pick).with_context(|| {
+        format!(
+            "unknown --batch-pick `{}` (expected one of: {})",
+            args.batch_pick,
+            BatchPick::NAMES
+        )
+    })?;
     config.ransac.seed = args.seed;
     let options = EvalOptions {
         sequence: args.sequence,

@@ -9,6 +9,7 @@ use clap::{Parser, Subcommand};
 mod estimate;
 mod eval;
 mod features;
+mod harvest;
 mod keys;
 mod migrate;
 mod openapi;
@@ -38,6 +39,8 @@ pub enum Command {
     Relpose(relpose::Args),
     /// Evaluate a pipeline mode on a sequence with ground truth (AUC@5/10/20).
     Eval(eval::Args),
+    /// Write the hypothesis scorer's training rows for a sequence (training/scorer).
+    Harvest(harvest::Args),
     /// Estimate the relative pose of one pair of images.
     Estimate(estimate::Args),
     /// Extract every frame of a folder with the pipeline's feature stage (training input).
@@ -61,6 +64,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Relpose(args) => relpose::run(args),
         Command::Eval(args) => eval::run(args),
+        Command::Harvest(args) => harvest::run(args),
         Command::Estimate(args) => estimate::run(args),
         Command::Features(args) => features::run(args),
         Command::Synth(args) => synth::run(args),

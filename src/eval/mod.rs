@@ -75,6 +75,8 @@ pub struct PairOutcome {
     /// Share of the matches whose keypoint in A lies on an independently moving vehicle (only
     /// for sequences with `dynamic/` masks, as `dashpose synth` writes).
     pub moving_share: Option<f64>,
+    /// The pair's confidence (scorer's predicted label in prior-scorer mode, else inlier ratio).
+    pub confidence: f64,
     pub failure: Option<String>,
     /// Milliseconds per stage for this pair; `features` counts both frames' extraction.
     pub ms: HashMap<String, f64>,
@@ -222,6 +224,7 @@ pub fn evaluate(
             moving_share: mask
                 .as_ref()
                 .and_then(|m| moving_share(&estimate.matches, fa, m)),
+            confidence: estimate.confidence,
             failure: estimate.failure.clone(),
             ms,
         });
@@ -441,6 +444,7 @@ mod tests {
             inliers: 0,
             match_precision: err.map(|e| 1.0 / e),
             moving_share: None,
+            confidence: 0.0,
             failure: err.is_none().then(|| "no pose".into()),
             ms: [("total".to_string(), total)].into_iter().collect(),
         }

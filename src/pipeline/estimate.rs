@@ -10,6 +10,7 @@ use nalgebra::Point2;
 use super::features::Features;
 use super::matcher::LearnedMatcher;
 use super::matching::{adaptive_band_px, match_guided, match_mutual_nearest, Match};
+use super::scorer::{self, ScoredInputs, ScorerSlot};
 use super::timings::StageTimings;
 use super::PipelineConfig;
 use crate::geometry::{
@@ -31,25 +32,37 @@ pub struct PairEstimate {
     /// One flag per match: inlier of the returned pose.
     pub inliers: Vec<bool>,
     pub num_inliers: usize,
-    /// In [0, 1]; inlier ratio until the learned scorer supplies its own confidence.
+    /// In [0, 1]: the scorer's predicted label of its pick when it ran, else the inlier ratio.
     pub confidence: f64,
     pub failure: Option<String>,
     pub timings: StageTimings,
 }
 
-/// Matches `a` against `b` and estimates the pose; never panics on degenerate input. `matcher`
-/// is the learned matcher when the config asks for it (it then sees `prior`'s epipolar lines in
-/// epi-ransac); otherwise `prior` guides nearest-neighbour matching when `config.matching.guided`
-/// is set.
+/// The learned stages a pair may run, owned by the [`super::Pipeline`] and lent per pair.
+#[derive(Default)]
+pub struct LearnedStages<'a> {
+    /// The learned matcher when the config asks for it (it sees the prior's epipolar lines in
+    /// epi-ransac and full); `None` = mutual nearest neighbours.
+    pub matcher: Option<&'a mut LearnedMatcher>,
+    /// The prior-aware scorer path (prior-scorer and full): with a prior, the pose comes from
+    /// the paper's top-100 hypotheses picked by `config.batch_pick` and the pair's confidence is
+    /// the scorer's; `None` (or no prior) = plain RANSAC.
+    pub scorer: Option<ScorerSlot<'a>>,
+}
+
+/// Matches `a` against `b` and estimates the pose; never panics on degenerate input. Without a
+/// learned matcher, `prior` guides nearest-neighbour matching when `config.matching.guided` is
+/// set.
 pub fn estimate_pair(
     config: &PipelineConfig,
-    matcher: Option<&mut LearnedMatcher>,
+    stages: LearnedStages<'_>,
     a: &Features,
     b: &Features,
     k_a: &Intrinsics,
     k_b: &Intrinsics,
     prior: Option<&RelativePose>,
 ) -> PairEstimate {
+    let LearnedStages { matcher, scorer } = stages;
     let mut out = PairEstimate::default();
     if let Some(matcher) = matcher {
         let lines_from = prior.filter(|_| config.encodes_epipolar_lines());
@@ -87,17 +100,34 @@ pub fn estimate_pair(
             )
         })
         .unzip();
-    let report = out.timings.time("ransac", || {
-        estimate_relative_pose(&points_a, &points_b, k_a, k_b, &config.ransac)
+    let matches = &out.matches;
+    let report = out.timings.time("ransac", || match (scorer, prior) {
+        (Some(ScorerSlot(session)), Some(prior)) => {
+            let inputs = ScoredInputs {
+                a,
+                b,
+                matches,
+                prior,
+                pick: config.batch_pick,
+                seed: config.ransac.seed,
+            };
+            scorer::estimate_scored(session, &points_a, &points_b, k_a, k_b, &inputs)
+                .map(|s| (s.report, s.confidence))
+                .map_err(|e| e.to_string())
+        }
+        _ => estimate_relative_pose(&points_a, &points_b, k_a, k_b, &config.ransac)
+            .map(|r| (r, None))
+            .map_err(|e| e.to_string()),
     });
     match report {
-        Ok(report) if report.num_inliers >= MIN_INLIERS => {
+        Ok((report, confidence)) if report.num_inliers >= MIN_INLIERS => {
             out.pose = Some(report.pose);
             out.num_inliers = report.num_inliers;
-            out.confidence = report.num_inliers as f64 / out.matches.len().max(1) as f64;
+            out.confidence =
+                confidence.unwrap_or(report.num_inliers as f64 / out.matches.len().max(1) as f64);
             out.inliers = report.inliers;
         }
-        Ok(report) => {
+        Ok((report, _)) => {
             out.num_inliers = report.num_inliers;
             out.failure = Some(format!(
                 "only {} inliers among {} matches (need {MIN_INLIERS})",
@@ -105,7 +135,7 @@ pub fn estimate_pair(
                 out.matches.len()
             ));
         }
-        Err(err) => out.failure = Some(err.to_string()),
+        Err(err) => out.failure = Some(err),
     }
     out
 }

@@ -22,6 +22,7 @@ pub mod matcher;
 pub mod matching;
 pub mod onnx;
 pub mod prior;
+pub mod scorer;
 pub mod sift;
 pub mod timings;
 
@@ -106,6 +107,11 @@ impl Mode {
     /// Modes whose answer or whose matcher/scorer use the motion prior.
     pub fn needs_prior(&self) -> bool {
         !matches!(self, Mode::Ransac)
+    }
+
+    /// Modes whose pose comes from the prior-aware hypothesis scorer (ablations 3 and 4).
+    pub fn uses_scorer(&self) -> bool {
+        matches!(self, Mode::PriorScorer | Mode::Full)
     }
 
     /// Every mode but the regressor's matches keypoints.
@@ -236,6 +242,8 @@ pub struct PipelineConfig {
     pub ransac: RansacOptions,
     /// Compute the motion prior even when the mode does not need it (reported with the pair).
     pub prior: bool,
+    /// How the prior-scorer mode picks from its top-100 batch (`scorer.rs`; learned by default).
+    pub batch_pick: scorer::BatchPick,
 }
 
 impl Default for PipelineConfig {
@@ -248,6 +256,7 @@ impl Default for PipelineConfig {
             matching: MatchOptions::default(),
             ransac: RansacOptions::default(),
             prior: true,
+            batch_pick: scorer::BatchPick::default(),
         }
     }
 }
@@ -282,26 +291,20 @@ pub struct Pipeline {
     /// `Some` when `config.matcher` is learned.
     matcher: Option<matcher::LearnedMatcher>,
     prior: Option<prior::MotionPrior>,
+    /// The hypothesis scorer's session (prior-scorer mode).
+    scorer: Option<scorer::HypothesisScorer>,
 }
 
 impl Pipeline {
     /// Builds the stages the config asks for; a stage that does not exist yet is an error.
     pub fn new(config: PipelineConfig) -> Result<Self, PipelineError> {
-        match (config.mode, config.matcher) {
-            (Mode::Ransac | Mode::Regressor, _) => {}
-            (Mode::EpiRansac, MatcherKind::Learned) => {}
-            (Mode::EpiRansac, MatcherKind::Mnn) => return Err(PipelineError::ModeUnavailable {
-                mode: Mode::EpiRansac.to_string(),
+        if let (Mode::EpiRansac | Mode::Full, MatcherKind::Mnn) = (config.mode, config.matcher) {
+            return Err(PipelineError::ModeUnavailable {
+                mode: config.mode.to_string(),
                 reason:
                     "the epipolar encoding is part of the learned matcher (use --matcher learned)"
                         .into(),
-            }),
-            (other, _) => {
-                return Err(PipelineError::ModeUnavailable {
-                    mode: other.to_string(),
-                    reason: "its learned models have not landed (see README, Status)".into(),
-                })
-            }
+            });
         }
         let extractor = match config.mode.needs_keypoints() {
             true => Some(new_extractor(config.features, config.max_keypoints)?),
@@ -315,11 +318,17 @@ impl Pipeline {
             true => Some(prior::MotionPrior::new()?),
             false => None,
         };
+        let scorer = match (config.mode.uses_scorer(), config.batch_pick) {
+            (true, scorer::BatchPick::Learned) => Some(scorer::HypothesisScorer::new()?),
+            // Non-learned picks still take the scorer's path (same top-100 batch) without a session.
+            _ => None,
+        };
         Ok(Self {
             config,
             extractor,
             matcher,
             prior,
+            scorer,
         })
     }
 
@@ -387,15 +396,17 @@ impl Pipeline {
         let prior_pose = combine(regressed);
         let mut out = match self.config.mode {
             Mode::Regressor => PairEstimate::default(),
-            _ => estimate::estimate_pair(
-                &self.config,
-                self.matcher.as_mut(),
-                a,
-                b,
-                k_a,
-                k_b,
-                prior_pose.as_ref(),
-            ),
+            _ => {
+                let stages = estimate::LearnedStages {
+                    matcher: self.matcher.as_mut(),
+                    scorer: self
+                        .config
+                        .mode
+                        .uses_scorer()
+                        .then_some(scorer::ScorerSlot(self.scorer.as_mut())),
+                };
+                estimate::estimate_pair(&self.config, stages, a, b, k_a, k_b, prior_pose.as_ref())
+            }
         };
         out.prior = prior_pose;
         if self.config.mode == Mode::Regressor {

@@ -10,6 +10,7 @@ mod ingest;
 mod learned;
 mod matcher;
 mod regressor;
+mod scorer;
 mod store;
 mod support;
 mod synth;

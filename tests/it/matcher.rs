@@ -43,7 +43,14 @@ fn epipolar_encoding_makes_matches_more_precise_on_an_unseen_drive() {
     let seq = unseen_drive(dir.path());
     let eval = |mode: &str| {
         json(&dashpose(&[
-            "eval", "--sequence", &seq, "--mode", mode, "--limit", "60", "--json",
+            "eval",
+            "--sequence",
+            &seq,
+            "--mode",
+            mode,
+            "--limit",
+            "60",
+            "--json",
         ]))
     };
     let (plain, epi) = (eval("ransac"), eval("epi-ransac"));
@@ -55,8 +62,15 @@ fn epipolar_encoding_makes_matches_more_precise_on_an_unseen_drive() {
         "match precision with the epipolar encoding {p_epi:.3} vs without {p_plain:.3}"
     );
     for r in [&plain, &epi] {
-        assert!(r["matches_per_pair"].as_f64().unwrap() > 30.0, "{}", r["matches_per_pair"]);
-        assert!(r["moving_match_share"].as_f64().is_some(), "synth writes masks");
+        assert!(
+            r["matches_per_pair"].as_f64().unwrap() > 30.0,
+            "{}",
+            r["matches_per_pair"]
+        );
+        assert!(
+            r["moving_match_share"].as_f64().is_some(),
+            "synth writes masks"
+        );
         let auc10 = r["auc10"].as_f64().unwrap();
         assert!(auc10 > 0.5, "{} AUC@10 {auc10}", r["mode"]);
     }
@@ -84,7 +98,13 @@ fn epi_ransac_needs_the_learned_matcher() {
     let dir = tempfile::tempdir().unwrap();
     let seq = unseen_drive(dir.path());
     let o = dashpose(&[
-        "eval", "--sequence", &seq, "--mode", "epi-ransac", "--matcher", "mnn",
+        "eval",
+        "--sequence",
+        &seq,
+        "--mode",
+        "epi-ransac",
+        "--matcher",
+        "mnn",
     ]);
     assert_eq!(o.status.code(), Some(2));
     let err = String::from_utf8_lossy(&o.stderr);

@@ -139,15 +139,17 @@ def random_pair(rng, seqs):
 
 
 def nll(log_assign, labels):
-    """Mean negative log-likelihood over matched pairs and dustbin assignments, per pair."""
+    """Negative log-likelihood of the GT assignment per pair, matches and dustbin assignments
+    weighted equally (LightGlue's balance): unmatched keypoints outnumber matches ~3:1 on these
+    pairs, and a plain mean over all terms taught a first run to send nearly everything to the
+    dustbin (2-4 matches per validation pair after 300 steps)."""
     losses = []
     for k, (matches, un_a, un_b) in enumerate(labels):
         la = log_assign[k]
-        terms = [la[matches[:, 0], matches[:, 1]]]
-        terms.append(la[np.nonzero(un_a)[0], -1])
-        terms.append(la[-1, np.nonzero(un_b)[0]])
-        t = torch.cat(terms)
-        losses.append(-t.mean() if len(t) else la.sum() * 0)
+        pos = la[matches[:, 0], matches[:, 1]]
+        neg = torch.cat([la[np.nonzero(un_a)[0], -1], la[-1, np.nonzero(un_b)[0]]])
+        parts = [-t.mean() for t in (pos, neg) if len(t)]
+        losses.append(torch.stack(parts).mean() if parts else la.sum() * 0)
     return torch.stack(losses).mean()
 
 
