@@ -26,9 +26,9 @@ for i in "${!seqs[@]}"; do
   limit=0
   [ "$i" -ge 2 ] && limit=${SYNTH_LIMIT:-0}
   tag=$(echo "$seq" | tr '/' '_')
-  $bin eval --sequence "$seq" --mode ransac --limit $limit --json > "$out/s_ransac_$tag.json"
+  $bin eval --sequence "$seq" --mode ransac --matcher mnn --limit $limit --json > "$out/s_ransac_$tag.json"
   for pick in learned msac inliers; do
-    $bin eval --sequence "$seq" --mode prior-scorer --batch-pick $pick --limit $limit --json > "$out/s_${pick}_$tag.json"
+    $bin eval --sequence "$seq" --mode prior-scorer --matcher mnn --batch-pick $pick --limit $limit --json > "$out/s_${pick}_$tag.json"
   done
   peer_limit=()
   [ "$limit" -gt 0 ] && peer_limit=(--limit "$limit")

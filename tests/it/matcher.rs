@@ -1,8 +1,9 @@
 //! The learned matcher through the built binary: on a drive it never saw (the generator's
 //! built-in curving path with extra moving vehicles, not one of the shared trajectories it was
-//! trained on) the epipolar encoding must make its matches more precise than the same network
-//! without a prior, and the pipeline must still find poses; a missing model is one clear error
-//! naming the file, and epi-ransac without the learned matcher is refused.
+//! trained on) the epipolar encoding must make its matches more precise and its poses better than
+//! the same network without a prior, and the full pipeline (plus the scorer) must find most poses;
+//! a missing model is one clear error naming the file, and epi-ransac without the learned matcher
+//! is refused.
 
 use std::process::Command;
 
@@ -53,17 +54,30 @@ fn epipolar_encoding_makes_matches_more_precise_on_an_unseen_drive() {
             "--json",
         ]))
     };
-    let (plain, epi) = (eval("ransac"), eval("epi-ransac"));
-    let precision = |r: &serde_json::Value| r["match_precision"].as_f64().expect("precision");
-    let (p_plain, p_epi) = (precision(&plain), precision(&epi));
-    // MEASURED_BOUNDS
+    let (plain, epi, full) = (eval("ransac"), eval("epi-ransac"), eval("full"));
+    let get = |r: &serde_json::Value, key: &str| r[key].as_f64().expect(key);
+    // Measured with the committed models on this drive (seed 19, 60 pairs): match precision
+    // 0.600 without prior, 0.673 with the encoding; AUC@10 0.277 (ransac), 0.504 (epi-ransac),
+    // 0.813 (full; mutual-NN: 0.413). The bounds keep about half of each measured gap, which a
+    // matcher that ignored its epipolar input (or a scorer that ignored the prior) cannot meet.
+    let (p_plain, p_epi) = (get(&plain, "match_precision"), get(&epi, "match_precision"));
     assert!(
-        p_epi > p_plain + 0.01,
+        p_epi > p_plain + 0.03,
         "match precision with the epipolar encoding {p_epi:.3} vs without {p_plain:.3}"
     );
+    let (a_plain, a_epi, a_full) = (
+        get(&plain, "auc10"),
+        get(&epi, "auc10"),
+        get(&full, "auc10"),
+    );
+    assert!(
+        a_epi > a_plain + 0.1,
+        "AUC@10 epi-ransac {a_epi:.3} vs ransac {a_plain:.3}"
+    );
+    assert!(a_full > 0.6, "AUC@10 of the full pipeline {a_full:.3}");
     for r in [&plain, &epi] {
         assert!(
-            r["matches_per_pair"].as_f64().unwrap() > 30.0,
+            get(r, "matches_per_pair") > 30.0,
             "{}",
             r["matches_per_pair"]
         );
@@ -71,8 +85,6 @@ fn epipolar_encoding_makes_matches_more_precise_on_an_unseen_drive() {
             r["moving_match_share"].as_f64().is_some(),
             "synth writes masks"
         );
-        let auc10 = r["auc10"].as_f64().unwrap();
-        assert!(auc10 > 0.5, "{} AUC@10 {auc10}", r["mode"]);
     }
 }
 
