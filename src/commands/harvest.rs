@@ -15,9 +15,9 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context;
-use nalgebra::Point2;
 
 use crate::dataset;
+use crate::pipeline::estimate::matched_points;
 use crate::pipeline::scorer::{self, BatchPick, ScoredInputs};
 use crate::pipeline::{image_io, FeatureKind, Mode, Pipeline, PipelineConfig};
 
@@ -101,17 +101,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             tracing::warn!(pair = n, "no motion prior; pair skipped");
             continue;
         };
-        let (points_a, points_b): (Vec<Point2<f64>>, Vec<Point2<f64>>) = estimate
-            .matches
-            .iter()
-            .map(|m| {
-                let (p, q) = (&fa.keypoints[m.a as usize], &fb.keypoints[m.b as usize]);
-                (
-                    Point2::new(p.x as f64, p.y as f64),
-                    Point2::new(q.x as f64, q.y as f64),
-                )
-            })
-            .unzip();
+        let (points_a, points_b) = matched_points(fa, fb, &estimate.matches);
         let inputs = ScoredInputs {
             a: fa,
             b: fb,

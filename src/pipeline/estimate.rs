@@ -89,17 +89,7 @@ pub fn estimate_pair(
         });
     }
     out.inliers = vec![false; out.matches.len()];
-    let (points_a, points_b): (Vec<Point2<f64>>, Vec<Point2<f64>>) = out
-        .matches
-        .iter()
-        .map(|m| {
-            let (ka, kb) = (&a.keypoints[m.a as usize], &b.keypoints[m.b as usize]);
-            (
-                Point2::new(ka.x as f64, ka.y as f64),
-                Point2::new(kb.x as f64, kb.y as f64),
-            )
-        })
-        .unzip();
+    let (points_a, points_b) = matched_points(a, b, &out.matches);
     let matches = &out.matches;
     let report = out.timings.time("ransac", || match (scorer, prior) {
         (Some(ScorerSlot(session)), Some(prior)) => {
@@ -138,4 +128,22 @@ pub fn estimate_pair(
         Err(err) => out.failure = Some(err),
     }
     out
+}
+
+/// The pixel positions of each match's keypoints in A and in B (what the estimators take).
+pub fn matched_points(
+    a: &Features,
+    b: &Features,
+    matches: &[Match],
+) -> (Vec<Point2<f64>>, Vec<Point2<f64>>) {
+    matches
+        .iter()
+        .map(|m| {
+            let (ka, kb) = (&a.keypoints[m.a as usize], &b.keypoints[m.b as usize]);
+            (
+                Point2::new(ka.x as f64, ka.y as f64),
+                Point2::new(kb.x as f64, kb.y as f64),
+            )
+        })
+        .unzip()
 }
