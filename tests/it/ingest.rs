@@ -439,6 +439,21 @@ async fn abandoned_upload_expires_and_its_bytes_are_removed() {
     }
 }
 
+/// The clip spec the store holds for a `POST /clips` response.
+async fn stored_spec(store: &Store, created: &Value) -> ClipSpec {
+    let clip_id: ClipId = created["clip_id"]
+        .as_str()
+        .expect("id")
+        .parse()
+        .expect("uuid");
+    let clip = store
+        .get_clip(&Scope::BackOffice, clip_id)
+        .await
+        .expect("read")
+        .expect("clip");
+    serde_json::from_value(clip.metadata).expect("spec")
+}
+
 #[tokio::test]
 async fn device_camera_profile_supplies_intrinsics_and_missing_ones_are_a_clear_error() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -478,17 +493,7 @@ async fn device_camera_profile_supplies_intrinsics_and_missing_ones_are_a_clear_
         // The device's profile is used when the upload names the device and gives no intrinsics.
         let (status, created) = post_clip(&client, &zip, json!({"device_id": "cam-7"})).await;
         assert_eq!(status, StatusCode::ACCEPTED, "{created}");
-        let clip_id: ClipId = created["clip_id"]
-            .as_str()
-            .expect("id")
-            .parse()
-            .expect("uuid");
-        let clip = store
-            .get_clip(&Scope::BackOffice, clip_id)
-            .await
-            .expect("read")
-            .expect("clip");
-        let spec: ClipSpec = serde_json::from_value(clip.metadata).expect("spec");
+        let spec = stored_spec(&store, &created).await;
         assert_eq!(
             spec.camera,
             CameraSpec::Pinhole(dashpose::geometry::Intrinsics::new(
@@ -503,17 +508,7 @@ async fn device_camera_profile_supplies_intrinsics_and_missing_ones_are_a_clear_
         )
         .await;
         assert_eq!(status, StatusCode::ACCEPTED);
-        let clip_id: ClipId = created["clip_id"]
-            .as_str()
-            .expect("id")
-            .parse()
-            .expect("uuid");
-        let clip = store
-            .get_clip(&Scope::BackOffice, clip_id)
-            .await
-            .expect("read")
-            .expect("clip");
-        let spec: ClipSpec = serde_json::from_value(clip.metadata).expect("spec");
+        let spec = stored_spec(&store, &created).await;
         assert_eq!(spec.camera, CameraSpec::HfovDeg(75.0));
 
         // Neither intrinsics nor a profile: the error names what to send.
