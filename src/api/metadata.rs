@@ -7,7 +7,10 @@ use utoipa::ToSchema;
 
 use super::error::ApiError;
 use super::time::millis_from_rfc3339;
-use crate::domain::spec::{CameraSpec, ClipSource, ClipSpec, PairPlan, SamplingSpec};
+use crate::domain::spec::{
+    CameraSpec, ClipSource, ClipSpec, Estimator, FeatureStage, PairPlan, PipelineChoice,
+    SamplingSpec,
+};
 use crate::domain::UnixMillis;
 use crate::geometry::Intrinsics;
 
@@ -75,6 +78,15 @@ pub struct ClipMetadata {
     pub device_id: Option<String>,
     /// RFC 3339, e.g. `2026-12-13T10:00:00Z`.
     pub captured_at: Option<String>,
+    /// Feature stage of the job: `sift` or `learned`. Omitted: `sift`.
+    #[schema(example = "sift")]
+    pub features: Option<String>,
+    /// Matcher and estimator of the job: `guided` (mutual nearest neighbours + ratio test on 4000
+    /// keypoints, re-matched in the motion prior's epipolar band, LO-RANSAC) or `full` (the
+    /// paper's: learned matcher with the prior's epipolar encoding + learned hypothesis scorer, on
+    /// 1024 keypoints; needs `features: sift`). Omitted: `guided`.
+    #[schema(example = "guided")]
+    pub estimator: Option<String>,
 }
 
 /// A validated metadata part.
@@ -237,6 +249,37 @@ fn pairs_from_input(p: Option<PairsInput>) -> Result<PairPlan, ApiError> {
     }
 }
 
+/// The job's pipeline; omitted fields take [`PipelineChoice::SERVICE_DEFAULT`]'s.
+fn pipeline_from_input(
+    features: Option<String>,
+    estimator: Option<String>,
+) -> Result<PipelineChoice, ApiError> {
+    let default = PipelineChoice::SERVICE_DEFAULT;
+    let features = match features {
+        None => default.features,
+        Some(f) => f
+            .parse::<FeatureStage>()
+            .map_err(|e| ApiError::invalid("metadata.features", e))?,
+    };
+    let estimator = match estimator {
+        None => default.estimator,
+        Some(e) => e
+            .parse::<Estimator>()
+            .map_err(|e| ApiError::invalid("metadata.estimator", e))?,
+    };
+    if (features, estimator) == (FeatureStage::Learned, Estimator::Full) {
+        return Err(ApiError::invalid(
+            "metadata.estimator",
+            "`full` needs features `sift`: the learned matcher's weights were trained on SIFT \
+             descriptors (use estimator `guided` with features `learned`)",
+        ));
+    }
+    Ok(PipelineChoice {
+        features,
+        estimator,
+    })
+}
+
 /// Parses and validates the metadata JSON for a clip uploaded as `source`, intrinsics required.
 pub fn validate_metadata(bytes: &[u8], source: ClipSource) -> Result<ValidMetadata, ApiError> {
     validate_metadata_with(bytes, source, CameraFallback::None)
@@ -317,6 +360,7 @@ pub fn validate_metadata_with(
         .map(|s| millis_from_rfc3339(&s))
         .transpose()
         .map_err(|why| ApiError::invalid("metadata.captured_at", why))?;
+    let pipeline = pipeline_from_input(raw.features, raw.estimator)?;
     Ok(ValidMetadata {
         spec: ClipSpec {
             camera,
@@ -324,6 +368,8 @@ pub fn validate_metadata_with(
             pairs,
             source,
             ground_truth: false,
+            features: pipeline.features,
+            estimator: pipeline.estimator,
         },
         vehicle_id,
         captured_at,
@@ -378,5 +424,48 @@ mod tests {
         let self_pair = r#"{"intrinsics":{"hfov_deg":90},"pairs":[[0,1],[3,3]]}"#;
         assert!(message(self_pair).starts_with("metadata.pairs[1]"));
         assert!(message("not json").starts_with("metadata"));
+    }
+
+    #[test]
+    fn pipeline_choice_is_validated_and_defaults_to_the_service_default() {
+        let spec = |json: &str| {
+            validate_metadata(json.as_bytes(), ClipSource::Zip)
+                .unwrap()
+                .spec
+                .pipeline()
+        };
+        assert_eq!(
+            spec(r#"{"intrinsics":{"hfov_deg":90}}"#),
+            PipelineChoice::SERVICE_DEFAULT
+        );
+        assert_eq!(
+            spec(r#"{"intrinsics":{"hfov_deg":90},"estimator":"full"}"#),
+            PipelineChoice {
+                features: FeatureStage::Sift,
+                estimator: Estimator::Full
+            }
+        );
+        assert_eq!(
+            spec(r#"{"intrinsics":{"hfov_deg":90},"features":"learned","estimator":"guided"}"#),
+            PipelineChoice {
+                features: FeatureStage::Learned,
+                estimator: Estimator::Guided
+            }
+        );
+        assert_eq!(
+            message(r#"{"intrinsics":{"hfov_deg":90},"estimator":"x"}"#),
+            "metadata.estimator: unknown `x`; expected guided or full"
+        );
+        assert_eq!(
+            message(r#"{"intrinsics":{"hfov_deg":90},"features":"orb"}"#),
+            "metadata.features: unknown `orb`; expected sift or learned"
+        );
+        assert!(message(r#"{"intrinsics":{"hfov_deg":90},"features":3}"#)
+            .starts_with("metadata.features"));
+        let learned_full =
+            r#"{"intrinsics":{"hfov_deg":90},"features":"learned","estimator":"full"}"#;
+        assert!(
+            message(learned_full).starts_with("metadata.estimator: `full` needs features `sift`")
+        );
     }
 }

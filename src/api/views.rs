@@ -116,7 +116,9 @@ pub struct ClipView {
     /// Sampled frames, known once the prepare task has decoded the clip.
     pub frame_count: Option<u32>,
     pub created_at: String,
-    /// The validated upload spec (camera, sampling, pair plan, source kind, ground truth).
+    /// The validated upload spec (camera, sampling, pair plan, source kind, ground truth, and
+    /// the pipeline its jobs run: `features` = `sift` | `learned`, `estimator` = `guided` |
+    /// `full`).
     #[schema(value_type = Object)]
     pub spec: serde_json::Value,
     /// Jobs of this clip, oldest first.
@@ -169,6 +171,10 @@ pub struct PairPoseView {
     pub frames: [u32; 2],
     /// `ok` or `failed`.
     pub status: String,
+    /// The pipeline that estimated the pair, `features+estimator` (e.g. `sift+full`); null
+    /// for pairs estimated before jobs chose their pipeline.
+    #[schema(example = "sift+guided")]
+    pub pipeline: Option<String>,
     /// Null when the pair failed.
     pub pose: Option<PoseView>,
     /// The regressor's motion prior; null until a regressor exists.
@@ -196,6 +202,7 @@ impl PairPoseView {
                 "failed"
             }
             .to_string(),
+            pipeline: record.pipeline.map(|p| p.to_string()),
             pose: record.pose.as_ref().map(PoseView::new),
             prior: record.prior.as_ref().map(PoseView::new),
             confidence: record.confidence,

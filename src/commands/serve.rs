@@ -12,10 +12,10 @@ use crate::api::{self, AppState};
 use crate::blobs::Blobs;
 use crate::config::{ServeArgs, StoreSettings, WorkerSettings};
 use crate::pipeline::decode::DecodeLimits;
-use crate::pipeline::PipelineConfig;
 use crate::queue::QueueConfig;
 use crate::store::{Store, StoreOptions};
-use crate::worker::{pipeline_factory, WorkerConfig, WorkerPool};
+use crate::worker::compute::job_pipeline_factory;
+use crate::worker::{WorkerConfig, WorkerPool};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -155,7 +155,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             store.clone(),
             blobs.clone(),
             worker_config(&settings.worker, "dashpose-serve"),
-            pipeline_factory(PipelineConfig::service()),
+            job_pipeline_factory(),
         )?;
         let housekeeping = tokio::spawn(ingest_housekeeping(store.clone(), blobs.clone()));
         let state = AppState::new(

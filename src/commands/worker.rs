@@ -6,8 +6,8 @@ use std::process::ExitCode;
 
 use super::serve::{open_store, runtime, shutdown_on_signal, sweep_orphans, worker_config};
 use crate::config::{StoreArgs, WorkerArgs};
-use crate::pipeline::PipelineConfig;
-use crate::worker::{pipeline_factory, WorkerPool};
+use crate::worker::compute::job_pipeline_factory;
+use crate::worker::WorkerPool;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -29,7 +29,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             store,
             blobs,
             worker_config(&worker, "dashpose-worker"),
-            pipeline_factory(PipelineConfig::service()),
+            job_pipeline_factory(),
         )?;
         tracing::info!(
             "worker running: {} compute threads on {} ({})",

@@ -350,6 +350,7 @@ mod tests {
             index,
             frames,
             status: "ok".into(),
+            pipeline: None,
             pose: Some(PoseView::new(&pose)),
             prior: None,
             confidence,

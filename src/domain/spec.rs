@@ -144,6 +144,112 @@ pub const CLIP_FILE: &str = "clip";
 /// File name of the uploaded ground truth inside a clip's blob directory.
 pub const GROUND_TRUTH_FILE: &str = "ground_truth.txt";
 
+/// Which feature stage a job's frames go through (`metadata.features`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FeatureStage {
+    /// SIFT in Rust. The default of specs stored before the choice existed: what they ran.
+    #[default]
+    Sift,
+    /// The project's learned extractor (`models/extractor.onnx`).
+    Learned,
+}
+
+/// Which matcher and pose estimator a job's pairs go through (`metadata.estimator`). What each
+/// one runs is said once, in `crate::pipeline::PipelineConfig::for_job`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Estimator {
+    /// Mutual nearest neighbours + ratio test, re-matched in the motion prior's epipolar band,
+    /// LO-RANSAC. The default of specs stored before the choice existed: what they ran.
+    #[default]
+    Guided,
+    /// The paper's estimator: learned matcher with the prior's epipolar encoding + learned
+    /// hypothesis scorer over the top-100 six-point hypotheses.
+    Full,
+}
+
+/// A job's pipeline: its feature stage and its estimator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+pub struct PipelineChoice {
+    pub features: FeatureStage,
+    pub estimator: Estimator,
+}
+
+impl PipelineChoice {
+    /// What an upload that names neither `features` nor `estimator` gets (measured in README
+    /// "Per-job pipeline choice").
+    pub const SERVICE_DEFAULT: PipelineChoice = PipelineChoice {
+        features: FeatureStage::Sift,
+        estimator: Estimator::Guided,
+    };
+}
+
+/// A choice name that is not one of the allowed values.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown `{value}`; expected {expected}")]
+pub struct UnknownChoice {
+    pub value: String,
+    pub expected: &'static str,
+}
+
+impl FeatureStage {
+    pub const EXPECTED: &'static str = "sift or learned";
+
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            FeatureStage::Sift => "sift",
+            FeatureStage::Learned => "learned",
+        }
+    }
+}
+
+impl std::str::FromStr for FeatureStage {
+    type Err = UnknownChoice;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "sift" => Ok(FeatureStage::Sift),
+            "learned" => Ok(FeatureStage::Learned),
+            _ => Err(UnknownChoice {
+                value: s.to_owned(),
+                expected: Self::EXPECTED,
+            }),
+        }
+    }
+}
+
+impl Estimator {
+    pub const EXPECTED: &'static str = "guided or full";
+
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Estimator::Guided => "guided",
+            Estimator::Full => "full",
+        }
+    }
+}
+
+impl std::str::FromStr for Estimator {
+    type Err = UnknownChoice;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "guided" => Ok(Estimator::Guided),
+            "full" => Ok(Estimator::Full),
+            _ => Err(UnknownChoice {
+                value: s.to_owned(),
+                expected: Self::EXPECTED,
+            }),
+        }
+    }
+}
+
+impl std::fmt::Display for PipelineChoice {
+    /// `features+estimator`, e.g. `sift+full`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}+{}", self.features.as_str(), self.estimator.as_str())
+    }
+}
+
 /// The validated upload: everything the worker needs besides the clip's files.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ClipSpec {
@@ -153,6 +259,22 @@ pub struct ClipSpec {
     pub source: ClipSource,
     /// A KITTI `poses.txt` was uploaded with the clip (line k = source frame k).
     pub ground_truth: bool,
+    /// The job's feature stage (absent from specs stored before the choice: `sift`).
+    #[serde(default)]
+    pub features: FeatureStage,
+    /// The job's estimator (absent from specs stored before the choice: `guided`).
+    #[serde(default)]
+    pub estimator: Estimator,
+}
+
+impl ClipSpec {
+    /// The pipeline the clip's jobs run.
+    pub fn pipeline(&self) -> PipelineChoice {
+        PipelineChoice {
+            features: self.features,
+            estimator: self.estimator,
+        }
+    }
 }
 
 /// One planned pair: its position in the job's pair list and its two sampled frames.
@@ -168,6 +290,10 @@ pub struct PlannedPair {
 pub struct PairBatch {
     pub intrinsics: Intrinsics,
     pub pairs: Vec<PlannedPair>,
+    /// The pipeline whose feature stage prepare ran; the pairs must run the same one (absent
+    /// from payloads queued before the choice: what those ran).
+    #[serde(default)]
+    pub pipeline: PipelineChoice,
 }
 
 /// A pose in stored form: `T_j_i` (maps points of frame i into frame j), unit translation.
@@ -221,6 +347,9 @@ pub struct PairRecord {
     /// GPS distance between the two frames, metres: the pair's metric scale.
     #[serde(default)]
     pub scale_m: Option<f64>,
+    /// The pipeline that estimated the pair (absent in records from before the choice).
+    #[serde(default)]
+    pub pipeline: Option<PipelineChoice>,
 }
 
 impl PairRecord {
@@ -288,6 +417,7 @@ mod tests {
             timings: Vec::new(),
             prior_source: None,
             scale_m: None,
+            pipeline: None,
         };
         assert!(!r.is_low_confidence());
         r.confidence = LOW_CONFIDENCE_BELOW - 1e-9;
@@ -328,6 +458,40 @@ mod tests {
             }
         );
         assert!(err.to_string().contains("pairs[1]"));
+    }
+
+    #[test]
+    fn specs_and_batches_stored_before_the_pipeline_choice_read_as_what_they_ran() {
+        let spec = ClipSpec {
+            camera: CameraSpec::HfovDeg(90.0),
+            sampling: SamplingSpec::All,
+            pairs: PairPlan::CONSECUTIVE,
+            source: ClipSource::Zip,
+            ground_truth: false,
+            features: FeatureStage::Learned,
+            estimator: Estimator::Full,
+        };
+        let mut json = serde_json::to_value(&spec).unwrap();
+        assert_eq!(json["features"], "learned");
+        assert_eq!(json["estimator"], "full");
+        let back: ClipSpec = serde_json::from_value(json.clone()).unwrap();
+        assert_eq!(back, spec);
+        let map = json.as_object_mut().unwrap();
+        map.remove("features");
+        map.remove("estimator");
+        let old: ClipSpec = serde_json::from_value(json).unwrap();
+        let ran = PipelineChoice {
+            features: FeatureStage::Sift,
+            estimator: Estimator::Guided,
+        };
+        assert_eq!(old.pipeline(), ran);
+        let batch: PairBatch = serde_json::from_value(serde_json::json!({
+            "intrinsics": Intrinsics::new(700.0, 700.0, 600.0, 180.0),
+            "pairs": [{"index": 0, "i": 0, "j": 1}],
+        }))
+        .unwrap();
+        assert_eq!(batch.pipeline, ran);
+        assert_eq!(ran.to_string(), "sift+guided");
     }
 
     #[test]

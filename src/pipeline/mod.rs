@@ -36,6 +36,7 @@ pub use features::{FeatureExtractor, Features, Keypoint, PriorMap};
 pub use matching::{Match, MatchOptions};
 pub use timings::StageTimings;
 
+use crate::domain::spec::{Estimator, FeatureStage, PipelineChoice};
 use crate::geometry::{Intrinsics, RansacOptions, RelativePose};
 
 /// Errors of the compute pipeline. `is_retryable` tells the queue whether another attempt may help.
@@ -262,13 +263,43 @@ impl Default for PipelineConfig {
 }
 
 impl PipelineConfig {
-    /// What the service's workers run: the default stages plus guided re-matching in the motion
-    /// prior's epipolar band (measured in README "Motion prior": KITTI 06 degraded AUC@5 0.640 →
-    /// 0.747, clean 0.936 → 0.937). `eval` keeps it off by default so its modes stay the paper's
-    /// ablations (`--guided` turns it on).
+    /// What the service's workers run for a job that does not choose: [`PipelineConfig::for_job`]
+    /// of [`PipelineChoice::SERVICE_DEFAULT`] (the choice, and why, in README "Per-job pipeline
+    /// choice").
     pub fn service() -> Self {
-        let mut config = Self::default();
-        config.matching.guided = true;
+        Self::for_job(PipelineChoice::SERVICE_DEFAULT)
+    }
+
+    /// What each per-job choice means, the one place that says it:
+    /// - `guided`: mutual nearest neighbours + ratio test on [`DEFAULT_MAX_KEYPOINTS`]
+    ///   keypoints, re-matched in the motion prior's epipolar band, LO-RANSAC (README "Motion
+    ///   prior": KITTI 06 degraded AUC@5 0.640 → 0.747 from the re-matching, clean 0.936 → 0.937).
+    ///   `eval` keeps the re-matching off by default so its modes stay the paper's ablations.
+    /// - `full`: the paper's estimator, [`Mode::Full`] — the learned matcher with the prior's
+    ///   epipolar encoding and the learned hypothesis scorer — on
+    ///   [`matcher::MATCHER_KEYPOINTS`] keypoints, the budget it was trained and sized for (as
+    ///   `eval --matcher learned`).
+    ///
+    /// The feature stage is the job's in both. Every service pipeline computes the prior, so
+    /// every stored pair carries it.
+    pub fn for_job(choice: PipelineChoice) -> Self {
+        let features = match choice.features {
+            FeatureStage::Sift => FeatureKind::Sift,
+            FeatureStage::Learned => FeatureKind::Learned,
+        };
+        let mut config = Self {
+            features,
+            prior: true,
+            ..Self::default()
+        };
+        match choice.estimator {
+            Estimator::Guided => config.matching.guided = true,
+            Estimator::Full => {
+                config.mode = Mode::Full;
+                config.matcher = MatcherKind::Learned;
+                config.max_keypoints = matcher::MATCHER_KEYPOINTS;
+            }
+        }
         config
     }
 
@@ -434,5 +465,34 @@ fn new_extractor(
             Ok(Box::new(sift::SiftExtractor::new(options)?))
         }
         FeatureKind::Learned => Ok(Box::new(learned::LearnedExtractor::new(max_keypoints)?)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_job_choice_builds_the_config_it_names() {
+        let choice = |features, estimator| PipelineChoice {
+            features,
+            estimator,
+        };
+        let guided = PipelineConfig::for_job(choice(FeatureStage::Sift, Estimator::Guided));
+        assert_eq!(
+            (guided.mode, guided.matcher, guided.features),
+            (Mode::Ransac, MatcherKind::Mnn, FeatureKind::Sift)
+        );
+        assert!(guided.matching.guided && guided.computes_prior());
+        assert_eq!(guided.max_keypoints, DEFAULT_MAX_KEYPOINTS);
+        let full = PipelineConfig::for_job(choice(FeatureStage::Sift, Estimator::Full));
+        assert_eq!(
+            (full.mode, full.matcher),
+            (Mode::Full, MatcherKind::Learned)
+        );
+        assert!(full.encodes_epipolar_lines() && full.computes_prior());
+        assert_eq!(full.max_keypoints, matcher::MATCHER_KEYPOINTS);
+        let learned = PipelineConfig::for_job(choice(FeatureStage::Learned, Estimator::Guided));
+        assert_eq!(learned.features, FeatureKind::Learned);
     }
 }

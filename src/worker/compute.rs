@@ -1,8 +1,13 @@
-//! The compute side of a worker: named OS threads, each owning one [`Compute`] (a `Pipeline`, or
-//! a stand-in in tests) for its whole life, fed task inputs over a channel and answering over a
-//! oneshot. Every task runs inside `catch_unwind`: a panic fails that task with its message, and
-//! the thread rebuilds its compute (whose state the panic may have broken) and serves on.
+//! The compute side of a worker: named OS threads, each owning its [`Compute`]s (`Pipeline`s, or
+//! stand-ins in tests) for its whole life, fed task inputs over a channel and answering over a
+//! oneshot. A thread keeps one compute per distinct [`PipelineChoice`] its jobs asked for
+//! ([`Computes`]), built on that thread the first time a job needs it and kept (ONNX sessions
+//! are created where they run and never per pair); a choice whose models cannot load fails its
+//! jobs with the reason, and the thread serves other choices on. Every task runs inside
+//! `catch_unwind`: a panic fails that task with its message, and the thread drops its computes
+//! (whose state the panic may have broken), to be rebuilt when next needed.
 
+use std::collections::HashMap;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::AtomicBool;
 use std::sync::mpsc;
@@ -13,7 +18,7 @@ use image::GrayImage;
 use super::tasks::{self, FinalizeInput, StopFlags};
 use super::TaskError;
 use crate::blobs::Blobs;
-use crate::domain::spec::PairBatch;
+use crate::domain::spec::{PairBatch, PipelineChoice};
 use crate::domain::{Clip, JobId};
 use crate::geometry::{Intrinsics, RelativePose};
 use crate::pipeline::decode::DecodeLimits;
@@ -87,12 +92,57 @@ impl Compute for Pipeline {
     }
 }
 
-/// Builds one compute per thread, on that thread (ONNX sessions are created where they run).
-pub type ComputeFactory = Arc<dyn Fn() -> Result<Box<dyn Compute>, PipelineError> + Send + Sync>;
+/// Builds the compute for one pipeline choice, on the thread that calls it (ONNX sessions are
+/// created where they run).
+pub type ComputeFactory =
+    Arc<dyn Fn(PipelineChoice) -> Result<Box<dyn Compute>, PipelineError> + Send + Sync>;
 
-/// The production factory: a `Pipeline` with `config`.
+/// The production factory: each job's own pipeline, [`PipelineConfig::for_job`].
+pub fn job_pipeline_factory() -> ComputeFactory {
+    Arc::new(|choice| {
+        Pipeline::new(PipelineConfig::for_job(choice)).map(|p| Box::new(p) as Box<dyn Compute>)
+    })
+}
+
+/// A `Pipeline` with `config` whatever the job chose (tests and experiments that pin a config).
 pub fn pipeline_factory(config: PipelineConfig) -> ComputeFactory {
-    Arc::new(move || Pipeline::new(config.clone()).map(|p| Box::new(p) as Box<dyn Compute>))
+    Arc::new(move |_| Pipeline::new(config.clone()).map(|p| Box::new(p) as Box<dyn Compute>))
+}
+
+/// One thread's computes, one per pipeline choice, each built on first use. A choice that could
+/// not be built keeps its reason (loading is not retried per task; it fails the same way).
+pub struct Computes {
+    factory: ComputeFactory,
+    built: HashMap<PipelineChoice, Result<Box<dyn Compute>, String>>,
+}
+
+impl Computes {
+    pub fn new(factory: ComputeFactory) -> Self {
+        Self {
+            factory,
+            built: HashMap::new(),
+        }
+    }
+
+    /// The compute of `choice`, built now if this thread has not needed it yet.
+    pub fn get(&mut self, choice: PipelineChoice) -> Result<&mut dyn Compute, TaskError> {
+        let factory = &self.factory;
+        let entry = self.built.entry(choice).or_insert_with(|| {
+            factory(choice).map_err(|why| {
+                tracing::warn!(%choice, %why, "pipeline unavailable: its jobs fail with this reason");
+                why.to_string()
+            })
+        });
+        match entry {
+            Ok(compute) => Ok(compute.as_mut()),
+            Err(why) => Err(TaskError::PipelineUnavailable(format!("{choice}: {why}"))),
+        }
+    }
+
+    /// Drops every compute (after a panic); each is rebuilt when next needed.
+    fn reset(&mut self) {
+        self.built.clear();
+    }
 }
 
 /// A task's input, gathered from the store by the async side.
@@ -119,16 +169,19 @@ pub fn spawn_compute_thread(
 ) -> std::io::Result<mpsc::Sender<ComputeRequest>> {
     let (tx, rx) = mpsc::channel::<ComputeRequest>();
     std::thread::Builder::new().name(name).spawn(move || {
-        let build = || factory().map_err(|e| e.to_string());
-        let mut compute = build();
-        if let Err(why) = &compute {
-            tracing::warn!(%why, "pipeline unavailable: prepare and pairs tasks will fail with this reason");
-        }
+        let mut computes = Computes::new(factory);
         while let Ok(request) = rx.recv() {
-            let stop = StopFlags { lease_lost: &request.lease_lost, shutdown: &request.shutdown };
+            let stop = StopFlags {
+                lease_lost: &request.lease_lost,
+                shutdown: &request.shutdown,
+            };
             let outcome = catch_unwind(AssertUnwindSafe(|| match &request.input {
-                TaskInput::Prepare { job, clip } => tasks::prepare(&mut compute, &blobs, *job, clip, &limits, &stop),
-                TaskInput::Pairs { job, batch } => tasks::pairs(&mut compute, &blobs, *job, batch, &stop),
+                TaskInput::Prepare { job, clip } => {
+                    tasks::prepare(&mut computes, &blobs, *job, clip, &limits, &stop)
+                }
+                TaskInput::Pairs { job, batch } => {
+                    tasks::pairs(&mut computes, &blobs, *job, batch, &stop)
+                }
                 TaskInput::Finalize(input) => tasks::finalize(&blobs, input),
             }));
             let result = outcome.unwrap_or_else(|panic| {
@@ -137,7 +190,7 @@ pub fn spawn_compute_thread(
                     .map(|s| s.to_string())
                     .or_else(|| panic.downcast_ref::<String>().cloned())
                     .unwrap_or_else(|| "unknown panic".into());
-                compute = build();
+                computes.reset();
                 Err(TaskError::Panic(message))
             });
             // The worker may have given up waiting (shutdown); then nobody needs the answer.

@@ -1,6 +1,7 @@
 //! The bodies of the three task kinds, synchronous, run on a compute thread: `prepare` (decode the
-//! clip, features per frame as blobs, plan the pair batches), `pairs` (estimate a batch of pairs
-//! from stored features) and `finalize` (chain the trajectory, metrics against ground truth, job
+//! clip, features per frame as blobs with the job's feature stage, plan the pair batches, each
+//! naming the job's pipeline), `pairs` (estimate a batch of pairs from stored features with the
+//! pipeline its batch names, so features and matching always agree) and `finalize` (chain the trajectory, metrics against ground truth, job
 //! timings). Each returns the [`Completion`] the worker commits atomically with the task; nothing
 //! here talks to the database, so a task killed at any instant leaves only files that its next
 //! attempt overwrites.
@@ -9,7 +10,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use super::compute::Compute;
+use super::compute::Computes;
 use super::TaskError;
 use crate::blobs::{BlobKey, Blobs};
 use crate::domain::spec::{
@@ -83,7 +84,7 @@ fn ground_truth(blobs: &Blobs, clip: &Clip) -> Result<Vec<RelativePose>, TaskErr
 
 /// Decodes the clip, extracts and stores features of every frame, and plans the pair batches.
 pub fn prepare(
-    compute: &mut Result<Box<dyn Compute>, String>,
+    computes: &mut Computes,
     blobs: &Blobs,
     job: JobId,
     clip: &Clip,
@@ -97,7 +98,7 @@ pub fn prepare(
     std::fs::create_dir_all(&scratch)
         .map_err(|e| TaskError::Io(format!("{}: {e}", scratch.display())))?;
     let result = prepare_in(
-        compute,
+        computes,
         blobs,
         job,
         clip,
@@ -115,6 +116,7 @@ pub fn prepare(
             let batch = PairBatch {
                 intrinsics,
                 pairs: chunk.to_vec(),
+                pipeline: spec.pipeline(),
             };
             Ok(NewTask {
                 kind: TaskKind::Pairs,
@@ -134,7 +136,7 @@ pub fn prepare(
 
 #[allow(clippy::too_many_arguments)]
 fn prepare_in(
-    compute: &mut Result<Box<dyn Compute>, String>,
+    computes: &mut Computes,
     blobs: &Blobs,
     job: JobId,
     clip: &Clip,
@@ -181,9 +183,7 @@ fn prepare_in(
             )));
         }
     }
-    let compute = compute
-        .as_mut()
-        .map_err(|why| TaskError::PipelineUnavailable(why.clone()))?;
+    let compute = computes.get(spec.pipeline())?;
     let mut size = None;
     for (k, frame) in frames.iter().enumerate() {
         stop.check()?;
@@ -285,15 +285,13 @@ fn match_record(a: &Features, b: &Features, estimate: &PairEstimate) -> MatchRec
 
 /// Estimates one batch of pairs from the features stored by prepare.
 pub fn pairs(
-    compute: &mut Result<Box<dyn Compute>, String>,
+    computes: &mut Computes,
     blobs: &Blobs,
     job: JobId,
     batch: &PairBatch,
     stop: &StopFlags<'_>,
 ) -> Result<Completion, TaskError> {
-    let compute = compute
-        .as_mut()
-        .map_err(|why| TaskError::PipelineUnavailable(why.clone()))?;
+    let compute = computes.get(batch.pipeline)?;
     let mut cache: BTreeMap<u32, Features> = BTreeMap::new();
     let mut timings = StageTimings::default();
     let mut results = Vec::with_capacity(batch.pairs.len());
@@ -334,6 +332,7 @@ pub fn pairs(
             timings: estimate.timings.stages.clone(),
             prior_source: Some(prior_source.as_str().to_owned()),
             scale_m: telemetry_prior::gps_distance(frames, pair.i, pair.j),
+            pipeline: Some(batch.pipeline),
         };
         let matches = match_record(a, b, &estimate);
         let json = |v: serde_json::Result<serde_json::Value>| {

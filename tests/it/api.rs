@@ -250,7 +250,7 @@ impl Compute for TableCompute {
 }
 
 fn table_factory(panic_on: Option<u32>) -> ComputeFactory {
-    Arc::new(move || Ok(Box::new(TableCompute { panic_on }) as Box<dyn Compute>))
+    Arc::new(move |_| Ok(Box::new(TableCompute { panic_on }) as Box<dyn Compute>))
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -721,7 +721,7 @@ async fn gopro_clip_gets_per_frame_telemetry_telemetry_priors_a_geojson_track_an
     assert_eq!(status, StatusCode::BAD_REQUEST);
 
     let factory: dashpose::worker::ComputeFactory =
-        Arc::new(|| Ok(Box::new(TelemetryEcho) as Box<dyn dashpose::worker::Compute>));
+        Arc::new(|_| Ok(Box::new(TelemetryEcho) as Box<dyn dashpose::worker::Compute>));
     let pool = dashpose::worker::WorkerPool::spawn(
         store.clone(),
         blobs.clone(),
