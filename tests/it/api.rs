@@ -381,6 +381,18 @@ impl Svc {
             .await
     }
 
+    /// Uploads a synthetic clip with its ground truth and `meta`; the `202` body.
+    async fn upload_synthetic(&self, clip: &SyntheticClip, meta: &Value) -> Value {
+        let parts = [
+            ("metadata", None, serde_json::to_vec(meta).expect("json")),
+            ("frames", None, clip.zip.clone()),
+            ("ground_truth", None, clip.poses_txt.clone().into_bytes()),
+        ];
+        let (status, _, body) = self.upload(&parts, None).await;
+        assert_eq!(status, StatusCode::ACCEPTED, "{body}");
+        body
+    }
+
     /// Polls `GET /jobs/{id}` until the job is final.
     async fn wait_final(&self, job: &str) -> Value {
         let start = Instant::now();
@@ -1322,17 +1334,7 @@ async fn synthetic_clip_served_auc_equals_the_pipeline_run_directly() {
     )
     .await
     .expect("sqlite");
-    let (status, _, body) = svc
-        .upload(
-            &[
-                ("metadata", None, serde_json::to_vec(&meta).expect("json")),
-                ("frames", None, clip.zip.clone()),
-                ("ground_truth", None, clip.poses_txt.clone().into_bytes()),
-            ],
-            None,
-        )
-        .await;
-    assert_eq!(status, StatusCode::ACCEPTED, "{body}");
+    let body = svc.upload_synthetic(&clip, &meta).await;
     let job = body["job_id"].as_str().expect("job").to_string();
     let view = svc.wait_final(&job).await;
     assert_eq!(view["status"], "succeeded", "{view}");
@@ -1819,4 +1821,216 @@ fn keys_command_creates_lists_revokes_and_bootstraps_once() {
         .expect("run");
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("--fleet `no spaces`"));
+}
+
+// ---------------------------------------------------------------------------------------------
+// Per-job pipeline choice (`metadata.features`, `metadata.estimator`)
+
+both!(
+    each_job_runs_the_pipeline_it_chose,
+    a_job_whose_pipeline_cannot_load_fails_naming_it_and_the_worker_serves_on,
+    bad_pipeline_choices_are_400_naming_the_field_and_store_nothing,
+);
+
+/// Frames of the synthetic clip the per-job choices run on, and its pair gaps.
+const CHOICE_FRAMES: usize = 6;
+const CHOICE_MAX_GAP: usize = 2;
+
+fn choice_of(features: &str, estimator: &str) -> dashpose::domain::spec::PipelineChoice {
+    dashpose::domain::spec::PipelineChoice {
+        features: features.parse().expect("features"),
+        estimator: estimator.parse().expect("estimator"),
+    }
+}
+
+/// Per-pair errors (degrees; `None` = no pose) of `config` run directly on `clip`'s frames, pairs
+/// `i, i + 1..=max_gap` in the service's plan order. Features go through their blob form as in
+/// the service (it stores the prior's dense map as f16, which moves the prior slightly, enough to
+/// change a guided re-match now and then).
+fn direct_errors(config: PipelineConfig, clip: &SyntheticClip, max_gap: usize) -> Vec<Option<f64>> {
+    let mut pipeline = dashpose::pipeline::Pipeline::new(config).expect("pipeline");
+    let features: Vec<_> = clip
+        .frames
+        .iter()
+        .map(|f| {
+            let stored = pipeline.extract(f).expect("features").0.to_bytes();
+            Features::from_bytes(&stored).expect("blob round trip")
+        })
+        .collect();
+    let (n, k) = (clip.frames.len(), clip.intrinsics);
+    (0..n)
+        .flat_map(|i| (1..=max_gap).map(move |g| (i, i + g)))
+        .filter(|&(_, j)| j < n)
+        .map(|(i, j)| {
+            let truth = clip.poses[j].inverse().compose(&clip.poses[i]);
+            let estimate = pipeline.estimate_pair(&features[i], &features[j], &k, &k);
+            estimate.pose.map(|p| p.error_against(&truth).max_deg())
+        })
+        .collect()
+}
+
+/// Served per-pair errors equal to `direct` (both seeded, PNG lossless: identical inputs; served
+/// poses went through a quaternion and JSON, so equal to ~1e-9 degrees).
+fn served_equals(served: &Value, direct: &[Option<f64>]) -> bool {
+    let per_pair = served["per_pair"].as_array().expect("per_pair");
+    per_pair.len() == direct.len()
+        && per_pair.iter().zip(direct).all(|(s, d)| match d {
+            Some(e) => approx(&s["error_deg"], *e, 1e-6),
+            None => s["error_deg"].is_null(),
+        })
+}
+
+async fn each_job_runs_the_pipeline_it_chose(backend: Backend) {
+    use dashpose::worker::compute::job_pipeline_factory;
+    let Some(svc) = Svc::start(backend, Some(job_pipeline_factory())).await else {
+        return;
+    };
+    let clip = SyntheticClip::new(CHOICE_FRAMES, 11);
+    let k = clip.intrinsics;
+    let mut jobs = Vec::new();
+    for (features, estimator) in [("sift", "full"), ("learned", "guided")] {
+        let meta = json!({"intrinsics": {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy},
+                          "pairs": {"min_gap": 1, "max_gap": CHOICE_MAX_GAP},
+                          "features": features, "estimator": estimator});
+        jobs.push((
+            features,
+            estimator,
+            svc.upload_synthetic(&clip, &meta).await,
+        ));
+    }
+    // What the worker would have run had it ignored the choice.
+    let default = direct_errors(PipelineConfig::service(), &clip, CHOICE_MAX_GAP);
+    for (features, estimator, created) in jobs {
+        let job = created["job_id"].as_str().expect("job");
+        let view = svc.wait_final(job).await;
+        assert_eq!(
+            view["status"], "succeeded",
+            "{features}+{estimator}: {view}"
+        );
+        let (_, clip_view) = svc
+            .get(&format!(
+                "/clips/{}",
+                created["clip_id"].as_str().expect("clip")
+            ))
+            .await;
+        assert_eq!(clip_view["spec"]["features"], features, "{clip_view}");
+        assert_eq!(clip_view["spec"]["estimator"], estimator, "{clip_view}");
+        let (_, poses) = svc.get(&format!("/jobs/{job}/poses")).await;
+        let pairs = poses["pairs"].as_array().expect("pairs");
+        assert!(!pairs.is_empty());
+        for pair in pairs {
+            assert_eq!(
+                pair["pipeline"],
+                format!("{features}+{estimator}"),
+                "{pair}"
+            );
+        }
+        // Only the guided estimator re-matches in the prior's epipolar band.
+        let rematched = view["timings"].get("guided_matching").is_some();
+        assert_eq!(rematched, estimator == "guided", "{}", view["timings"]);
+        let (_, metrics) = svc.get(&format!("/jobs/{job}/metrics")).await;
+        let chosen = direct_errors(
+            PipelineConfig::for_job(choice_of(features, estimator)),
+            &clip,
+            CHOICE_MAX_GAP,
+        );
+        assert!(
+            served_equals(&metrics, &chosen),
+            "{features}+{estimator}: served {metrics}, direct {chosen:?}"
+        );
+        // The two choices differ from the default on these frames, so equality above is not
+        // the default pipeline's answer passing for the chosen one.
+        assert!(
+            !served_equals(&metrics, &default),
+            "{features}+{estimator} served what sift+guided computes: {default:?}"
+        );
+        eprintln!(
+            "{features}+{estimator} via the service: AUC@5 {} AUC@10 {} AUC@20 {}",
+            metrics["auc5"], metrics["auc10"], metrics["auc20"]
+        );
+    }
+    svc.stop().await;
+}
+
+async fn a_job_whose_pipeline_cannot_load_fails_naming_it_and_the_worker_serves_on(
+    backend: Backend,
+) {
+    use dashpose::domain::spec::FeatureStage;
+    const REASON: &str = "stand-in: the extractor model is missing";
+    let factory: ComputeFactory = Arc::new(|choice| match choice.features {
+        FeatureStage::Learned => Err(PipelineError::Extraction(REASON.into())),
+        FeatureStage::Sift => Ok(Box::new(TableCompute { panic_on: None }) as Box<dyn Compute>),
+    });
+    let Some(svc) = Svc::start(backend, Some(factory)).await else {
+        return;
+    };
+    let svc_ref = &svc;
+    let upload = |features: &'static str| async move {
+        let parts = [
+            ("metadata", None, metadata(json!({"features": features}))),
+            ("frames", None, frames_zip(FRAMES)),
+        ];
+        let (status, _, body) = svc_ref.upload(&parts, None).await;
+        assert_eq!(status, StatusCode::ACCEPTED, "{body}");
+        body["job_id"].as_str().expect("job").to_string()
+    };
+    let broken = upload("learned").await;
+    let view = svc.wait_final(&broken).await;
+    assert_eq!(view["status"], "failed", "{view}");
+    let error = view["error"].as_str().unwrap_or_default();
+    assert!(
+        error.contains("learned+guided") && error.contains(REASON),
+        "the error names the pipeline and why it could not load: {view}"
+    );
+    let fine = upload("sift").await;
+    assert_eq!(svc.wait_final(&fine).await["status"], "succeeded");
+    svc.stop().await;
+}
+
+async fn bad_pipeline_choices_are_400_naming_the_field_and_store_nothing(backend: Backend) {
+    let Some(svc) = Svc::start(backend, None).await else {
+        return;
+    };
+    let cases = [
+        (
+            json!({"estimator": "x"}),
+            "metadata.estimator: unknown `x`; expected guided or full",
+        ),
+        (
+            json!({"features": "orb"}),
+            "metadata.features: unknown `orb`; expected sift or learned",
+        ),
+        (
+            json!({"features": "learned", "estimator": "full"}),
+            "metadata.estimator: `full` needs features `sift`",
+        ),
+    ];
+    for (extra, expected) in &cases {
+        let (status, _, body) = svc
+            .upload(
+                &[
+                    ("metadata", None, metadata(extra.clone())),
+                    ("frames", None, frames_zip(3)),
+                ],
+                None,
+            )
+            .await;
+        assert_eq!(status, StatusCode::BAD_REQUEST, "{body}");
+        let message = body["message"].as_str().unwrap_or_default();
+        assert!(message.starts_with(expected), "{extra}: {body}");
+        // The resumable upload validates its metadata with the same validator.
+        let meta: Value = serde_json::from_slice(&metadata(extra.clone())).expect("json");
+        let create =
+            json!({"size": 10, "sha256": "0".repeat(64), "part": "frames", "metadata": meta});
+        let request = Request::post("/uploads")
+            .header("content-type", "application/json")
+            .body(Body::from(create.to_string()))
+            .expect("request");
+        let (status, _, body) = svc.call(request).await;
+        assert_eq!(status, StatusCode::BAD_REQUEST, "{body}");
+        let message = body["message"].as_str().unwrap_or_default();
+        assert!(message.starts_with(expected), "/uploads {extra}: {body}");
+    }
+    assert_eq!(svc.clip_dirs(), 0);
+    svc.stop().await;
 }
