@@ -84,7 +84,8 @@ pub struct ClipMetadata {
     /// Matcher and estimator of the job: `guided` (mutual nearest neighbours + ratio test on 4000
     /// keypoints, re-matched in the motion prior's epipolar band, LO-RANSAC) or `full` (the
     /// paper's: learned matcher with the prior's epipolar encoding + learned hypothesis scorer, on
-    /// 1024 keypoints; needs `features: sift`). Omitted: `guided`.
+    /// 1024 keypoints; needs `features: sift`). Omitted: `full`, or `guided` with
+    /// `features: learned`.
     #[schema(example = "guided")]
     pub estimator: Option<String>,
 }
@@ -249,7 +250,8 @@ fn pairs_from_input(p: Option<PairsInput>) -> Result<PairPlan, ApiError> {
     }
 }
 
-/// The job's pipeline; omitted fields take [`PipelineChoice::SERVICE_DEFAULT`]'s.
+/// The job's pipeline; omitted fields take [`PipelineChoice::SERVICE_DEFAULT`]'s, except that
+/// learned features without an estimator get `guided`.
 fn pipeline_from_input(
     features: Option<String>,
     estimator: Option<String>,
@@ -262,6 +264,8 @@ fn pipeline_from_input(
             .map_err(|e| ApiError::invalid("metadata.features", e))?,
     };
     let estimator = match estimator {
+        // `full` needs SIFT descriptors (below), so learned features default to `guided`.
+        None if features == FeatureStage::Learned => Estimator::Guided,
         None => default.estimator,
         Some(e) => e
             .parse::<Estimator>()
@@ -445,12 +449,17 @@ mod tests {
                 estimator: Estimator::Full
             }
         );
+        let learned_guided = PipelineChoice {
+            features: FeatureStage::Learned,
+            estimator: Estimator::Guided,
+        };
         assert_eq!(
             spec(r#"{"intrinsics":{"hfov_deg":90},"features":"learned","estimator":"guided"}"#),
-            PipelineChoice {
-                features: FeatureStage::Learned,
-                estimator: Estimator::Guided
-            }
+            learned_guided
+        );
+        assert_eq!(
+            spec(r#"{"intrinsics":{"hfov_deg":90},"features":"learned"}"#),
+            learned_guided
         );
         assert_eq!(
             message(r#"{"intrinsics":{"hfov_deg":90},"estimator":"x"}"#),

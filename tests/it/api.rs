@@ -1898,9 +1898,14 @@ async fn each_job_runs_the_pipeline_it_chose(backend: Backend) {
             svc.upload_synthetic(&clip, &meta).await,
         ));
     }
-    // What the worker would have run had it ignored the choice.
-    let default = direct_errors(PipelineConfig::service(), &clip, CHOICE_MAX_GAP);
-    for (features, estimator, created) in jobs {
+    let direct: Vec<_> = jobs
+        .iter()
+        .map(|(features, estimator, _)| {
+            let config = PipelineConfig::for_job(choice_of(features, estimator));
+            direct_errors(config, &clip, CHOICE_MAX_GAP)
+        })
+        .collect();
+    for (n, (features, estimator, created)) in jobs.into_iter().enumerate() {
         let job = created["job_id"].as_str().expect("job");
         let view = svc.wait_final(job).await;
         assert_eq!(
@@ -1929,20 +1934,16 @@ async fn each_job_runs_the_pipeline_it_chose(backend: Backend) {
         let rematched = view["timings"].get("guided_matching").is_some();
         assert_eq!(rematched, estimator == "guided", "{}", view["timings"]);
         let (_, metrics) = svc.get(&format!("/jobs/{job}/metrics")).await;
-        let chosen = direct_errors(
-            PipelineConfig::for_job(choice_of(features, estimator)),
-            &clip,
-            CHOICE_MAX_GAP,
-        );
+        let (chosen, other) = (&direct[n], &direct[1 - n]);
         assert!(
-            served_equals(&metrics, &chosen),
+            served_equals(&metrics, chosen),
             "{features}+{estimator}: served {metrics}, direct {chosen:?}"
         );
-        // The two choices differ from the default on these frames, so equality above is not
-        // the default pipeline's answer passing for the chosen one.
+        // The two choices differ on these frames, so the equality above is not one pipeline's
+        // answer passing for both.
         assert!(
-            !served_equals(&metrics, &default),
-            "{features}+{estimator} served what sift+guided computes: {default:?}"
+            !served_equals(&metrics, other),
+            "{features}+{estimator} served what the other job's pipeline computes: {other:?}"
         );
         eprintln!(
             "{features}+{estimator} via the service: AUC@5 {} AUC@10 {} AUC@20 {}",

@@ -479,7 +479,12 @@ fn telemetry_prior_auc_of_the_full_pipeline_on_synthetic_drives() {
         let frames = align_to_frames(&telemetry, &drive.times, &ImuToCamera::default());
         let pairs =
             dashpose::dataset::read_pairs(&drive.seq().join("pairs_gap5-13.txt")).expect("pairs");
-        let mut pipeline = Pipeline::new(PipelineConfig::service()).expect("service pipeline");
+        // SIFT + guided re-matching: the estimator whose matching the prior guides directly.
+        let guided = dashpose::domain::spec::PipelineChoice {
+            features: dashpose::domain::spec::FeatureStage::Sift,
+            estimator: dashpose::domain::spec::Estimator::Guided,
+        };
+        let mut pipeline = Pipeline::new(PipelineConfig::for_job(guided)).expect("guided pipeline");
         let k = dashpose::dataset::read_calib(&drive.seq().join("calib.txt"))
             .expect("calib")
             .intrinsics;
