@@ -8,9 +8,9 @@
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use dashpose::geometry::synthetic::{street_scene, SceneOptions};
-use dashpose::geometry::{estimate_relative_pose_with, Correspondences, RelativePose};
+use dashpose::geometry::{Correspondences, RelativePose};
 use dashpose::pipeline::scorer::{
-    estimate_scored, ransac_options, BatchPick, HypothesisScorer, ScoredInputs,
+    estimate_scored, hypothesis_batch, ransac_options, BatchPick, HypothesisScorer, ScoredInputs,
 };
 use dashpose::pipeline::{Features, Keypoint, Match};
 use nalgebra::{Point2, Rotation3, Vector3};
@@ -100,19 +100,11 @@ fn scorer(c: &mut Criterion) {
                 })
             });
         }
-        // Hypothesis generation alone (no batch pick, no refinement).
+        // Hypothesis generation alone (the batch; no pick, no refinement).
         let data = Correspondences::new(&p.points_a, &p.points_b, &p.k, &p.k).expect("valid");
-        let mut options = ransac_options(0);
-        options.local_optimization = false;
+        let options = ransac_options(0);
         group.bench_with_input(BenchmarkId::new("hypotheses only", n), &n, |bench, _| {
-            bench.iter(|| {
-                estimate_relative_pose_with(
-                    &data,
-                    &options,
-                    &mut dashpose::geometry::ransac::InlierCount,
-                )
-                .expect("a pose")
-            })
+            bench.iter(|| hypothesis_batch(&data, &options))
         });
     }
     group.finish();

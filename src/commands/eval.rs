@@ -8,9 +8,8 @@ use std::process::ExitCode;
 use anyhow::Context;
 
 use crate::eval::{evaluate, format_table, EvalOptions};
-use crate::pipeline::matcher::MATCHER_KEYPOINTS;
 use crate::pipeline::scorer::BatchPick;
-use crate::pipeline::{FeatureKind, MatcherKind, Mode, PipelineConfig, DEFAULT_MAX_KEYPOINTS};
+use crate::pipeline::{FeatureKind, MatcherKind, Mode, PipelineConfig};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -38,6 +37,10 @@ pub struct Args {
     /// Re-match inside the motion prior's epipolar band (implies the prior).
     #[arg(long)]
     guided: bool,
+    /// Answer a pair the estimator fails on with its motion prior, counted as `prior_fallbacks`
+    /// (implies the prior; off: a failure counts as an infinite error, as in the paper).
+    #[arg(long)]
+    prior_fallback: bool,
     /// Matcher: learned (attention + Sinkhorn; epipolar encoding in epi-ransac) or mnn (mutual
     /// nearest neighbours + ratio test).
     #[arg(long, default_value = "learned")]
@@ -57,16 +60,13 @@ pub struct Args {
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let matcher = args.matcher.parse::<MatcherKind>()?;
-    let default_keypoints = match matcher {
-        MatcherKind::Learned => MATCHER_KEYPOINTS,
-        MatcherKind::Mnn => DEFAULT_MAX_KEYPOINTS,
-    };
     let mut config = PipelineConfig {
         mode: args.mode.parse::<Mode>()?,
         features: args.features.parse::<FeatureKind>()?,
         matcher,
-        prior: args.with_prior || args.guided,
-        max_keypoints: args.max_keypoints.unwrap_or(default_keypoints),
+        prior: args.with_prior || args.guided || args.prior_fallback,
+        prior_fallback: args.prior_fallback,
+        max_keypoints: args.max_keypoints.unwrap_or(matcher.default_keypoints()),
         ..PipelineConfig::default()
     };
     config.matching.guided = args.guided;

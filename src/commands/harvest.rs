@@ -1,5 +1,7 @@
-//! `dashpose harvest --sequence DIR --out PREFIX [--features sift] [--guided] [--every K]
-//! [--limit N] [--seed S]`: the hypothesis scorer's training data. Per pair of the sequence's pair
+//! `dashpose harvest --sequence DIR --out PREFIX [--features sift] [--matcher mnn|learned]
+//! [--max-keypoints N] [--guided] [--every K] [--limit N] [--seed S]`: the hypothesis scorer's
+//! training data (`--matcher learned`: the matches `--mode full` estimates from, with the
+//! prior's epipolar encoding). Per pair of the sequence's pair
 //! file it runs the pipeline's matching and motion prior, generates the paper's top-100 batch
 //! (`pipeline::scorer::harvest_batch`, the same rows the scorer sees at inference) and writes
 //!
@@ -19,7 +21,7 @@ use anyhow::Context;
 use crate::dataset;
 use crate::pipeline::estimate::matched_points;
 use crate::pipeline::scorer::{self, BatchPick, ScoredInputs};
-use crate::pipeline::{image_io, FeatureKind, Mode, Pipeline, PipelineConfig};
+use crate::pipeline::{image_io, FeatureKind, MatcherKind, Mode, Pipeline, PipelineConfig};
 
 /// Floats appended to each feature row: R (9), t (3), inlier count (1).
 const POSE_FLOATS: usize = 13;
@@ -38,7 +40,14 @@ pub struct Args {
     /// Feature stage: sift or learned.
     #[arg(long, default_value = "sift")]
     features: String,
-    /// Re-match inside the prior's epipolar band (as the service does).
+    /// Matcher: mnn (mutual nearest neighbours + ratio) or learned (with the prior's epipolar
+    /// encoding, as `--mode full`).
+    #[arg(long, default_value = "mnn")]
+    matcher: String,
+    /// Keypoint budget per frame (default: the matcher's, as `eval`).
+    #[arg(long)]
+    max_keypoints: Option<usize>,
+    /// Re-match inside the prior's epipolar band (as the service does; mnn only).
     #[arg(long)]
     guided: bool,
     /// Keep every K-th pair of the file.
@@ -68,9 +77,16 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let calib = dataset::read_calib(&seq.join("calib.txt"))?.intrinsics;
     // The pipeline supplies matches and the prior; its own RANSAC is cut to one sample because
     // `harvest_batch` generates the batch.
+    let matcher = args.matcher.parse::<MatcherKind>()?;
     let mut config = PipelineConfig {
-        mode: Mode::Ransac,
+        // epi-ransac: the learned matcher sees the prior's epipolar lines, as in full.
+        mode: match matcher {
+            MatcherKind::Mnn => Mode::Ransac,
+            MatcherKind::Learned => Mode::EpiRansac,
+        },
         features: args.features.parse::<FeatureKind>()?,
+        matcher,
+        max_keypoints: args.max_keypoints.unwrap_or(matcher.default_keypoints()),
         prior: true,
         ..PipelineConfig::default()
     };
@@ -153,6 +169,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let meta = serde_json::json!({
         "sequence": seq,
         "features": args.features,
+        "matcher": args.matcher,
         "guided": args.guided,
         "feature_width": width,
         "cdf_bins": scorer::CDF_BINS,

@@ -78,6 +78,9 @@ pub struct PairOutcome {
     /// The pair's confidence (scorer's predicted label in prior-scorer mode, else inlier ratio).
     pub confidence: f64,
     pub failure: Option<String>,
+    /// The pose is the motion prior because the estimator failed for this reason
+    /// (`--prior-fallback`).
+    pub prior_fallback: Option<String>,
     /// Milliseconds per stage for this pair; `features` counts both frames' extraction.
     pub ms: HashMap<String, f64>,
 }
@@ -129,6 +132,8 @@ pub struct EvalReport {
     pub auc20: f64,
     pub pairs: usize,
     pub failures: usize,
+    /// Pairs answered by the motion prior after the estimator failed (`--prior-fallback`).
+    pub prior_fallbacks: usize,
     /// Median of the pair errors, failures counted as infinite (`null` if more than half failed).
     pub median_err_deg: Option<f64>,
     /// Medians of the rotation and translation-direction errors of the pairs with a pose.
@@ -226,6 +231,7 @@ pub fn evaluate(
                 .and_then(|m| moving_share(&estimate.matches, fa, m)),
             confidence: estimate.confidence,
             failure: estimate.failure.clone(),
+            prior_fallback: estimate.prior_fallback.clone(),
             ms,
         });
         progress(i + 1, pairs.len());
@@ -364,6 +370,10 @@ pub fn summarize(
         auc20: pose.auc20,
         pairs: per_pair.len(),
         failures: pose.failures,
+        prior_fallbacks: per_pair
+            .iter()
+            .filter(|p| p.prior_fallback.is_some())
+            .count(),
         median_err_deg: pose.median_err_deg,
         median_rot_err_deg: pose.median_rot_err_deg,
         median_trans_err_deg: pose.median_trans_err_deg,
@@ -446,6 +456,7 @@ mod tests {
             moving_share: None,
             confidence: 0.0,
             failure: err.is_none().then(|| "no pose".into()),
+            prior_fallback: None,
             ms: [("total".to_string(), total)].into_iter().collect(),
         }
     }

@@ -36,8 +36,8 @@ pub use ransac::{
     DEFAULT_THRESHOLD_PX,
 };
 pub use relative::{
-    estimate_relative_pose, estimate_relative_pose_with, Correspondences, EssentialModel,
-    RansacReport,
+    estimate_from_batch, estimate_relative_pose, estimate_relative_pose_with, hypothesis_chunks,
+    relative_pose_hypotheses, Correspondences, EssentialModel, RansacReport,
 };
 pub use sampson::{
     fundamental_from_essential, sampson_distance, sampson_distance_sq, SAMPSON_THRESHOLD_PAPER_PX2,

@@ -8,8 +8,9 @@ use nalgebra::{Matrix3, Point2, Vector3};
 use super::essential::{in_front, pose_from_essential, poses_from_essential};
 use super::five_point::essential_five_point;
 use super::ransac::{
-    ransac, Consensus, ConsensusKind, Estimator, Hypothesis, InlierCount, MinimalSample, Msac,
-    RansacOptions, UniformSampler,
+    chunk_seed, finish_batch, hypothesis_chunk, ransac, Consensus, ConsensusKind, Estimator,
+    Hypothesis, InlierCount, MinimalSample, Msac, RansacOptions, RansacOutcome, UniformSampler,
+    BATCH_CHUNK_SAMPLES,
 };
 use super::refine::{refine_relative_pose, RefineOptions, RobustLoss};
 use super::{GeometryError, Intrinsics, RelativePose};
@@ -337,7 +338,70 @@ pub fn estimate_relative_pose_with<C: Consensus<EssentialModel>>(
         threshold_sq,
     )
     .ok_or(GeometryError::NoModelFound)?;
+    report_from_outcome(data, options, consensus, outcome)
+}
 
+/// Chunk `chunk` of the fixed hypothesis batch of `options` (`max_iterations` samples in total, in
+/// chunks of [`BATCH_CHUNK_SAMPLES`], chunk `c` seeded [`chunk_seed`]`(seed, c)`; scored by
+/// `options.consensus`; each chunk keeps its `top_k` best). Chunks are independent, so a caller
+/// may run them on any threads and merge them ([`super::ransac::merge_chunks`]): the batch is the same either way.
+pub fn relative_pose_hypotheses(
+    data: &Correspondences,
+    options: &RansacOptions,
+    chunk: usize,
+) -> Vec<Hypothesis<EssentialModel>> {
+    let first = chunk * BATCH_CHUNK_SAMPLES;
+    let samples = BATCH_CHUNK_SAMPLES.min(options.max_iterations.saturating_sub(first));
+    let threshold_sq = options.threshold_px * options.threshold_px;
+    let mut estimator = RelativePoseEstimator::new(data, options.sample, options.threshold_px);
+    let mut sampler = UniformSampler::new(chunk_seed(options.seed, chunk));
+    let (k, t) = (options.top_k, threshold_sq);
+    match options.consensus {
+        ConsensusKind::InlierCount => {
+            hypothesis_chunk(&mut estimator, &InlierCount, &mut sampler, samples, k, t)
+        }
+        ConsensusKind::Msac => hypothesis_chunk(&mut estimator, &Msac, &mut sampler, samples, k, t),
+    }
+}
+
+/// Number of chunks [`relative_pose_hypotheses`] splits `options.max_iterations` samples into.
+pub fn hypothesis_chunks(options: &RansacOptions) -> usize {
+    options.max_iterations.div_ceil(BATCH_CHUNK_SAMPLES)
+}
+
+/// The estimate from a fixed batch `top` (best first, from merged [`relative_pose_hypotheses`]):
+/// `consensus` picks, LO refines the pick (`options.local_optimization`), then the same polish and
+/// cheirality decomposition as [`estimate_relative_pose_with`].
+pub fn estimate_from_batch<C: Consensus<EssentialModel>>(
+    data: &Correspondences,
+    options: &RansacOptions,
+    consensus: &mut C,
+    top: Vec<Hypothesis<EssentialModel>>,
+) -> Result<RansacReport, GeometryError> {
+    options.validate()?;
+    let threshold_sq = options.threshold_px * options.threshold_px;
+    let mut estimator = RelativePoseEstimator::new(data, options.sample, options.threshold_px);
+    let outcome = finish_batch(
+        &mut estimator,
+        consensus,
+        top,
+        options.max_iterations,
+        options.local_optimization,
+        threshold_sq,
+    )
+    .ok_or(GeometryError::NoModelFound)?;
+    report_from_outcome(data, options, consensus, outcome)
+}
+
+/// Polish of the RANSAC winner, cheirality decomposition, inliers and parallax flag.
+fn report_from_outcome<C: Consensus<EssentialModel>>(
+    data: &Correspondences,
+    options: &RansacOptions,
+    consensus: &C,
+    outcome: RansacOutcome<EssentialModel>,
+) -> Result<RansacReport, GeometryError> {
+    let needed = options.sample.size();
+    let threshold_sq = options.threshold_px * options.threshold_px;
     let mut residuals = vec![0.0; data.len()];
     let mut model = outcome.model;
     data.sampson_distances_sq(&model.essential, &mut residuals);

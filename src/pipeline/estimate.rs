@@ -35,7 +35,25 @@ pub struct PairEstimate {
     /// In [0, 1]: the scorer's predicted label of its pick when it ran, else the inlier ratio.
     pub confidence: f64,
     pub failure: Option<String>,
+    /// Why the pose is the motion prior rather than an estimate (`PipelineConfig::prior_fallback`
+    /// on and the estimator failed for this reason); `None` for an estimated pose.
+    pub prior_fallback: Option<String>,
     pub timings: StageTimings,
+}
+
+impl PairEstimate {
+    /// Answers a failed pair with its motion prior, when it has one: the pose becomes the prior,
+    /// the failure becomes [`PairEstimate::prior_fallback`], confidence 0 (so the service flags
+    /// it low-confidence) and no match is an inlier.
+    pub fn fall_back_to_prior(&mut self) {
+        if let (None, Some(prior), true) = (self.pose, self.prior, self.failure.is_some()) {
+            self.pose = Some(prior);
+            self.prior_fallback = self.failure.take();
+            self.confidence = 0.0;
+            self.num_inliers = 0;
+            self.inliers.fill(false);
+        }
+    }
 }
 
 /// The learned stages a pair may run, owned by the [`super::Pipeline`] and lent per pair.
@@ -146,4 +164,54 @@ pub fn matched_points(
             )
         })
         .unzip()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_failed_pair_falls_back_to_its_prior_and_an_estimated_one_does_not() {
+        let prior = RelativePose::new(
+            nalgebra::Rotation3::from_euler_angles(0.0, 0.02, 0.0),
+            nalgebra::Vector3::new(0.0, 0.0, 1.0),
+        );
+        let failed = || PairEstimate {
+            prior: Some(prior),
+            inliers: vec![true, false],
+            num_inliers: 1,
+            confidence: 0.5,
+            failure: Some("only 1 inliers among 2 matches (need 15)".into()),
+            ..PairEstimate::default()
+        };
+        let mut out = failed();
+        out.fall_back_to_prior();
+        assert_eq!(out.pose, Some(prior));
+        assert_eq!(out.failure, None);
+        assert_eq!(out.prior_fallback.as_deref(), failed().failure.as_deref());
+        assert_eq!((out.confidence, out.num_inliers), (0.0, 0));
+        assert_eq!(out.inliers, vec![false, false]);
+
+        // No prior: the failure stays a failure.
+        let mut no_prior = PairEstimate {
+            prior: None,
+            ..failed()
+        };
+        no_prior.fall_back_to_prior();
+        assert!(no_prior.pose.is_none() && no_prior.failure.is_some());
+
+        // An estimated pose is kept.
+        let estimated = RelativePose::new(
+            nalgebra::Rotation3::identity(),
+            nalgebra::Vector3::new(1.0, 0.0, 0.0),
+        );
+        let mut ok = PairEstimate {
+            pose: Some(estimated),
+            failure: None,
+            ..failed()
+        };
+        ok.fall_back_to_prior();
+        assert_eq!(ok.pose, Some(estimated));
+        assert!(ok.prior_fallback.is_none());
+    }
 }

@@ -205,6 +205,15 @@ impl MatcherKind {
             MatcherKind::Learned => "learned",
         }
     }
+
+    /// The keypoint budget per frame this matcher is run at: the learned matcher's training size
+    /// ([`matcher::MATCHER_KEYPOINTS`]), SIFT's default for mutual NN.
+    pub fn default_keypoints(&self) -> usize {
+        match self {
+            MatcherKind::Mnn => DEFAULT_MAX_KEYPOINTS,
+            MatcherKind::Learned => matcher::MATCHER_KEYPOINTS,
+        }
+    }
 }
 
 impl FromStr for MatcherKind {
@@ -244,6 +253,10 @@ pub struct PipelineConfig {
     pub prior: bool,
     /// How the prior-scorer mode picks from its top-100 batch (`scorer.rs`; learned by default).
     pub batch_pick: scorer::BatchPick,
+    /// A pair the estimator fails on (too few matches or inliers) is answered by its motion prior,
+    /// flagged (`PairEstimate::prior_fallback`, confidence 0). Off by default so `eval`'s modes
+    /// stay the paper's ablations, where a failure counts as an infinite error.
+    pub prior_fallback: bool,
 }
 
 impl Default for PipelineConfig {
@@ -257,6 +270,7 @@ impl Default for PipelineConfig {
             ransac: RansacOptions::default(),
             prior: true,
             batch_pick: scorer::BatchPick::default(),
+            prior_fallback: false,
         }
     }
 }
@@ -414,6 +428,9 @@ impl Pipeline {
                 out.failure = Some(format!("motion prior: {err}"));
             }
             out.pose = out.prior;
+        }
+        if self.config.prior_fallback {
+            out.fall_back_to_prior();
         }
         timings.merge(&out.timings);
         out.timings = timings;

@@ -4,7 +4,7 @@
 //! `models/scorer.md`) picks the final one from that batch; the pick is refined on its inliers.
 //!
 //! ```text
-//! matches ─► Correspondences ─► ransac(six-point, inlier count, top 100) ──► batch
+//! matches ─► Correspondences ─► 8 chunks × 125 six-point samples (rayon), inlier count ─► top 100 = batch
 //! batch ─► per hypothesis: inlier CDF (64) │ prior Sampson of the 6 seeds (6) + pose-to-prior
 //!          angles (2) │ seed descriptors (D)
 //!       ─► scorer.onnx (normalised across the batch) ─► logits ─► argmax ─► LO + polish ─► pose
@@ -23,13 +23,15 @@ use nalgebra::{Matrix3, Point2};
 use super::features::Features;
 use super::matching::Match;
 use super::onnx::{repo_root, OnnxError, OnnxModel, OutputTensor};
-use crate::geometry::ransac::{Consensus, Estimator, InlierCount, Score};
+use rayon::prelude::*;
+
+use crate::geometry::ransac::{merge_chunks, Consensus, Estimator, InlierCount, Score};
 use crate::geometry::relative::RelativePoseEstimator;
 use crate::geometry::sampson::SAMPSON_THRESHOLD_PAPER_PX2;
 use crate::geometry::{
-    estimate_relative_pose_with, fundamental_from_essential, Correspondences, EssentialModel,
-    GeometryError, Hypothesis, Intrinsics, MinimalSample, RansacOptions, RansacReport,
-    RelativePose,
+    estimate_from_batch, fundamental_from_essential, hypothesis_chunks, relative_pose_hypotheses,
+    Correspondences, EssentialModel, GeometryError, Hypothesis, Intrinsics, MinimalSample,
+    RansacOptions, RansacReport, RelativePose,
 };
 
 /// Environment variable that overrides the scorer model path.
@@ -100,6 +102,41 @@ pub fn ransac_options(seed: u64) -> RansacOptions {
         top_k: TOP_HYPOTHESES,
         ..RansacOptions::default()
     }
+}
+
+/// The paper's batch under `options` ([`ransac_options`]): the top [`TOP_HYPOTHESES`] of
+/// [`HYPOTHESES`] six-point samples by inlier count. The samples run in fixed chunks on the rayon
+/// pool (on 2 cores about half the time of one loop) and the batch is the same for any number of
+/// threads, since each chunk has its own seed and the merge is ordered.
+pub fn hypothesis_batch(
+    data: &Correspondences,
+    options: &RansacOptions,
+) -> Vec<Hypothesis<EssentialModel>> {
+    let chunks: Vec<_> = (0..hypothesis_chunks(options))
+        .into_par_iter()
+        .map(|chunk| relative_pose_hypotheses(data, options, chunk))
+        .collect();
+    merge_chunks(chunks, options.top_k)
+}
+
+/// [`hypothesis_batch`], with the errors of a pair that cannot give one: fewer correspondences
+/// than a sample, or no sample with a model.
+fn checked_batch(
+    data: &Correspondences,
+    options: &RansacOptions,
+) -> Result<Vec<Hypothesis<EssentialModel>>, GeometryError> {
+    let needed = options.sample.size();
+    if data.len() < needed {
+        return Err(GeometryError::TooFewCorrespondences {
+            needed,
+            got: data.len(),
+        });
+    }
+    let batch = hypothesis_batch(data, options);
+    if batch.is_empty() {
+        return Err(GeometryError::NoModelFound);
+    }
+    Ok(batch)
 }
 
 /// `b_k = #(d² < δ_k) / n` for `δ_k = (k + 1) / CDF_BINS · d_eps` (paper III-C); `residuals_sq`
@@ -409,7 +446,9 @@ pub fn estimate_scored(
         logit: None,
         error: None,
     };
-    let report = estimate_relative_pose_with(&data, &ransac_options(inputs.seed), &mut consensus)?;
+    let options = ransac_options(inputs.seed);
+    let batch = checked_batch(&data, &options)?;
+    let report = estimate_from_batch(&data, &options, &mut consensus, batch)?;
     if let Some(err) = consensus.error {
         return Err(err);
     }
@@ -441,16 +480,13 @@ pub fn harvest_batch(
 ) -> Result<HarvestedBatch, ScorerError> {
     let data = Correspondences::new(points_a, points_b, k_a, k_b)?;
     let descriptors = MatchDescriptors::new(inputs.a, inputs.b, inputs.matches);
-    let mut options = ransac_options(inputs.seed);
-    // Only the batch is wanted: skip the winner's refinement.
-    options.local_optimization = false;
-    let report = estimate_relative_pose_with(&data, &options, &mut InlierCount)?;
+    let hypotheses = checked_batch(&data, &ransac_options(inputs.seed))?;
     let mut builder = FeatureBuilder::default();
-    builder.fill(&data, &report.top_hypotheses, &descriptors, inputs.prior);
+    builder.fill(&data, &hypotheses, &descriptors, inputs.prior);
     Ok(HarvestedBatch {
         width: feature_width(descriptors.dim),
         rows: builder.rows,
-        hypotheses: report.top_hypotheses,
+        hypotheses,
     })
 }
 
@@ -519,5 +555,42 @@ mod tests {
         assert!(out
             .iter()
             .all(|d| d.is_finite() && *d <= PRIOR_DISTANCE_CAP_PX2));
+    }
+
+    #[test]
+    fn the_batch_is_the_same_on_one_thread_and_on_several() {
+        use crate::geometry::synthetic::{street_scene, SceneOptions};
+        let p = street_scene(
+            5,
+            &SceneOptions {
+                num_points: 300,
+                outlier_ratio: 0.3,
+                ..Default::default()
+            },
+        );
+        let data = Correspondences::new(&p.points_a, &p.points_b, &p.k, &p.k).expect("valid");
+        let options = ransac_options(11);
+        let on = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("a pool")
+                .install(|| hypothesis_batch(&data, &options))
+        };
+        let (one, three) = (on(1), on(3));
+        assert_eq!(one.len(), TOP_HYPOTHESES);
+        let key = |b: &[Hypothesis<EssentialModel>]| -> Vec<(Vec<usize>, usize)> {
+            b.iter()
+                .map(|h| (h.sample.clone(), h.num_inliers))
+                .collect()
+        };
+        assert_eq!(key(&one), key(&three));
+        assert!(
+            one.windows(2).all(|w| w[0].num_inliers >= w[1].num_inliers),
+            "best first"
+        );
+        // 70 % inliers: the best of 1000 samples has (nearly) all of them.
+        let inliers = p.is_inlier.iter().filter(|f| **f).count();
+        assert!(one[0].num_inliers as f64 >= 0.95 * inliers as f64);
     }
 }

@@ -250,6 +250,34 @@ impl<M: Clone> TopK<M> {
     }
 }
 
+/// The buffers of one sampling loop, allocated once per call.
+struct Scratch<M> {
+    n: usize,
+    sample_size: usize,
+    sample: Vec<usize>,
+    models: Vec<M>,
+    residuals: Vec<f64>,
+}
+
+impl<M> Scratch<M> {
+    /// `None` when the estimator has fewer data than one minimal sample.
+    fn for_estimator<E: Estimator<Model = M>>(estimator: &E) -> Option<Self> {
+        let n = estimator.num_data();
+        let sample_size = estimator.sample_size();
+        if n < sample_size || sample_size == 0 {
+            return None;
+        }
+        Some(Self {
+            n,
+            sample_size,
+            sample: vec![0; sample_size],
+            // At most ten five-point solutions per sample, times the decompositions kept.
+            models: Vec::with_capacity(16),
+            residuals: vec![0.0; n],
+        })
+    }
+}
+
 /// LO-RANSAC. Returns `None` when no sample produced a model. `threshold_sq` is the inlier
 /// threshold in the estimator's squared-residual unit.
 pub fn ransac<E, C, S>(
@@ -264,14 +292,13 @@ where
     C: Consensus<E::Model>,
     S: Sampler,
 {
-    let n = estimator.num_data();
-    let sample_size = estimator.sample_size();
-    if n < sample_size || sample_size == 0 {
-        return None;
-    }
-    let mut sample = vec![0usize; sample_size];
-    let mut models: Vec<E::Model> = Vec::with_capacity(16);
-    let mut residuals = vec![0.0f64; n];
+    let Scratch {
+        n,
+        sample_size,
+        mut sample,
+        mut models,
+        mut residuals,
+    } = Scratch::for_estimator(estimator)?;
     let mut top = TopK::new(options.top_k);
 
     let mut best: Option<(E::Model, Score)> = None;
@@ -330,33 +357,154 @@ where
 
     let top = top.into_sorted();
     // A batch scorer may overrule the in-loop ranking; its pick is refined like any final model.
-    let (mut model, mut score) = match consensus.select(&top) {
-        Some(i) if i < top.len() => (
-            top[i].model.clone(),
-            Score {
-                value: top[i].score,
-                num_inliers: top[i].num_inliers,
-            },
-        ),
+    let chosen = match consensus.select(&top) {
+        Some(i) if i < top.len() => top[i].model_and_score(),
         _ => best?,
     };
-    if options.local_optimization {
-        let mut refined = model.clone();
-        estimator.residuals_sq(&refined, &mut residuals);
-        estimator.refine(&mut refined, &residuals, threshold_sq);
-        estimator.residuals_sq(&refined, &mut residuals);
-        let refined_score = consensus.score(&residuals, threshold_sq);
-        if refined_score.value >= score.value {
-            model = refined;
-            score = refined_score;
+    let finish = Finish {
+        local_optimization: options.local_optimization,
+        threshold_sq,
+        iterations,
+    };
+    Some(finish.outcome(estimator, consensus, chosen, top, &mut residuals))
+}
+
+impl<M: Clone> Hypothesis<M> {
+    fn model_and_score(&self) -> (M, Score) {
+        (
+            self.model.clone(),
+            Score {
+                value: self.score,
+                num_inliers: self.num_inliers,
+            },
+        )
+    }
+}
+
+/// How a chosen model becomes the outcome.
+struct Finish {
+    local_optimization: bool,
+    threshold_sq: f64,
+    iterations: usize,
+}
+
+impl Finish {
+    /// The chosen model, refined by LO when `local_optimization` is on and the refinement does not
+    /// lower its score, with the batch `top` (`residuals`: scratch of `num_data` length).
+    fn outcome<E: Estimator, C: Consensus<E::Model>>(
+        &self,
+        estimator: &mut E,
+        consensus: &C,
+        (mut model, mut score): (E::Model, Score),
+        top: Vec<Hypothesis<E::Model>>,
+        residuals: &mut [f64],
+    ) -> RansacOutcome<E::Model> {
+        if self.local_optimization {
+            let mut refined = model.clone();
+            estimator.residuals_sq(&refined, residuals);
+            estimator.refine(&mut refined, residuals, self.threshold_sq);
+            estimator.residuals_sq(&refined, residuals);
+            let refined_score = consensus.score(residuals, self.threshold_sq);
+            if refined_score.value >= score.value {
+                model = refined;
+                score = refined_score;
+            }
+        }
+        RansacOutcome {
+            model,
+            score,
+            iterations: self.iterations,
+            top,
         }
     }
-    Some(RansacOutcome {
-        model,
-        score,
+}
+
+/// Samples per chunk of a fixed hypothesis batch ([`hypothesis_chunk`]): fixed, so the batch a
+/// caller assembles from chunks run on any number of threads is the same.
+pub const BATCH_CHUNK_SAMPLES: usize = 125;
+
+/// Seed of chunk `chunk` of a batch seeded `seed` (chunk 0 keeps the seed itself).
+pub fn chunk_seed(seed: u64, chunk: usize) -> u64 {
+    // The 64-bit golden-ratio increment spreads neighbouring chunks over ChaCha's seed space.
+    seed ^ (chunk as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+}
+
+/// One chunk of a fixed-budget hypothesis batch (the paper's scorer input): exactly `samples`
+/// minimal samples, every model scored by `consensus`, no adaptive stopping and no LO (only the
+/// batch's pick is refined, by [`finish_batch`]). Returns the chunk's `top_k` best, best first.
+pub fn hypothesis_chunk<E, C, S>(
+    estimator: &mut E,
+    consensus: &C,
+    sampler: &mut S,
+    samples: usize,
+    top_k: usize,
+    threshold_sq: f64,
+) -> Vec<Hypothesis<E::Model>>
+where
+    E: Estimator,
+    C: Consensus<E::Model>,
+    S: Sampler,
+{
+    let Some(Scratch {
+        n,
+        mut sample,
+        mut models,
+        mut residuals,
+        ..
+    }) = Scratch::for_estimator(estimator)
+    else {
+        return Vec::new();
+    };
+    let mut top = TopK::new(top_k);
+    for _ in 0..samples {
+        sampler.sample(n, &mut sample);
+        models.clear();
+        estimator.fit(&sample, &mut models);
+        for model in &models {
+            estimator.residuals_sq(model, &mut residuals);
+            let score = consensus.score(&residuals, threshold_sq);
+            top.offer(model, &sample, score, &residuals, threshold_sq);
+        }
+    }
+    top.into_sorted()
+}
+
+/// The `top_k` best of the chunks' hypotheses, best first; ties keep chunk order, so the merge is
+/// deterministic.
+pub fn merge_chunks<M>(chunks: Vec<Vec<Hypothesis<M>>>, top_k: usize) -> Vec<Hypothesis<M>> {
+    let mut all: Vec<Hypothesis<M>> = chunks.into_iter().flatten().collect();
+    // Stable sort: equal scores stay in chunk order.
+    all.sort_by(|a, b| b.score.total_cmp(&a.score));
+    all.truncate(top_k);
+    all
+}
+
+/// The outcome of a fixed batch `top` (best first): `consensus.select`'s pick (the best when it
+/// declines), refined as [`ransac`]'s final model. `None` for an empty batch.
+pub fn finish_batch<E, C>(
+    estimator: &mut E,
+    consensus: &mut C,
+    top: Vec<Hypothesis<E::Model>>,
+    iterations: usize,
+    local_optimization: bool,
+    threshold_sq: f64,
+) -> Option<RansacOutcome<E::Model>>
+where
+    E: Estimator,
+    C: Consensus<E::Model>,
+{
+    let first = top.first()?;
+    let chosen = match consensus.select(&top) {
+        Some(i) if i < top.len() => top[i].model_and_score(),
+        _ => first.model_and_score(),
+    };
+    let mut residuals = vec![0.0f64; estimator.num_data()];
+    let finish = Finish {
+        local_optimization,
+        threshold_sq,
         iterations,
-        top,
-    })
+    };
+    Some(finish.outcome(estimator, consensus, chosen, top, &mut residuals))
 }
 
 #[cfg(test)]
