@@ -28,7 +28,9 @@ use super::metadata::{
 use super::views::CreatedView;
 use super::AppState;
 use crate::blobs::{BlobKey, Blobs, TempBlob};
-use crate::domain::spec::{CameraSpec, ClipSource, SamplingSpec, CLIP_FILE, GROUND_TRUTH_FILE};
+use crate::domain::spec::{
+    CameraSpec, ClipSource, SamplingSpec, CLIP_FILE, GROUND_TRUTH_FILE, TELEMETRY_SIDE_FILE,
+};
 use crate::domain::ClipId;
 use crate::pipeline::decode::{inspect_archive, sniff_format, ClipFormat};
 use crate::queue::DEFAULT_MAX_ATTEMPTS;
@@ -38,6 +40,8 @@ use crate::store::NewClip;
 pub const MAX_METADATA_BYTES: usize = 4 << 20;
 /// Largest `ground_truth` part: ~130 bytes a line, 100k frames.
 pub const MAX_GROUND_TRUTH_BYTES: usize = 16 << 20;
+/// Largest `telemetry` part (a GPX or NMEA side file).
+pub use crate::telemetry::sidecar::MAX_SIDE_FILE_BYTES as MAX_TELEMETRY_BYTES;
 /// Longest `Idempotency-Key`.
 pub const MAX_IDEMPOTENCY_KEY_LEN: usize = 200;
 /// The multipart form of `POST /clips` (for the documentation; parts are read as a stream).
@@ -55,6 +59,12 @@ pub struct ClipUpload {
     /// KITTI `poses.txt` (12 numbers per line, camera-to-world, line k = source frame k).
     #[schema(value_type = Option<String>, format = Binary)]
     ground_truth: Option<Vec<u8>>,
+    /// A GPX or NMEA side file with the video's GPS (at most 16 MiB; told apart by content).
+    /// Parsed by the job: a broken or unknown one is reported in `/jobs/{id}/telemetry` and
+    /// ignored. Time-aligned by `metadata.telemetry_offset_s`, else by the video's creation time
+    /// when that overlaps the log, else first fix = clip start.
+    #[schema(value_type = Option<String>, format = Binary)]
+    telemetry: Option<Vec<u8>>,
 }
 
 fn multipart_error(err: MultipartError) -> ApiError {
@@ -108,6 +118,7 @@ fn request_fingerprint(parts: &Parts) -> String {
     for (name, bytes) in [
         ("metadata", &parts.metadata),
         ("ground_truth", &parts.ground_truth),
+        ("telemetry", &parts.telemetry),
     ] {
         if let Some(bytes) = bytes {
             sha.update(name.as_bytes());
@@ -140,6 +151,8 @@ pub(super) struct Parts {
     pub(super) clip_sha256: [u8; 32],
     pub(super) metadata: Option<Vec<u8>>,
     pub(super) ground_truth: Option<Vec<u8>>,
+    /// A GPX/NMEA side file, stored as the clip's [`TELEMETRY_SIDE_FILE`].
+    pub(super) telemetry: Option<Vec<u8>>,
 }
 
 async fn read_parts(mut multipart: Multipart, blobs: &Blobs) -> Result<Parts, ApiError> {
@@ -151,10 +164,11 @@ async fn read_parts(mut multipart: Multipart, blobs: &Blobs) -> Result<Parts, Ap
             "frames" => "frames",
             "metadata" => "metadata",
             "ground_truth" => "ground_truth",
+            "telemetry" => "telemetry",
             other => {
                 return Err(ApiError::invalid(
                     &format!("part `{other}`"),
-                    "unknown; expected video or frames, metadata, ground_truth",
+                    "unknown; expected video or frames, metadata, ground_truth, telemetry",
                 ))
             }
         };
@@ -175,6 +189,9 @@ async fn read_parts(mut multipart: Multipart, blobs: &Blobs) -> Result<Parts, Ap
             }
             "ground_truth" if parts.ground_truth.is_none() => {
                 parts.ground_truth = Some(read_small(field, part, MAX_GROUND_TRUTH_BYTES).await?);
+            }
+            "telemetry" if parts.telemetry.is_none() => {
+                parts.telemetry = Some(read_small(field, part, MAX_TELEMETRY_BYTES).await?);
             }
             _ => return Err(ApiError::invalid(part, "sent twice")),
         }
@@ -307,6 +324,12 @@ pub(super) async fn accept_clip(
         }
     };
     let mut valid = resolve_metadata(state, caller, &metadata, source).await?;
+    if parts.telemetry.is_some() && source != ClipSource::Video {
+        return Err(ApiError::invalid(
+            "telemetry",
+            "only with a video part: frame archives have no clock to align GPS to",
+        ));
+    }
     let ground_truth_poses = match &parts.ground_truth {
         None => None,
         Some(bytes) => {
@@ -366,18 +389,23 @@ pub(super) async fn accept_clip(
         .persist(&BlobKey::clip_file(clip_id, CLIP_FILE))
         .await
         .map_err(ApiError::internal)?];
-    if let Some(bytes) = &parts.ground_truth {
-        let mut temp = state
-            .blobs
-            .create_temp()
-            .await
-            .map_err(ApiError::internal)?;
-        temp.write(bytes).await.map_err(ApiError::internal)?;
-        stored.push(
-            temp.persist(&BlobKey::clip_file(clip_id, GROUND_TRUTH_FILE))
+    for (bytes, name) in [
+        (&parts.ground_truth, GROUND_TRUTH_FILE),
+        (&parts.telemetry, TELEMETRY_SIDE_FILE),
+    ] {
+        if let Some(bytes) = bytes {
+            let mut temp = state
+                .blobs
+                .create_temp()
                 .await
-                .map_err(ApiError::internal)?,
-        );
+                .map_err(ApiError::internal)?;
+            temp.write(bytes).await.map_err(ApiError::internal)?;
+            stored.push(
+                temp.persist(&BlobKey::clip_file(clip_id, name))
+                    .await
+                    .map_err(ApiError::internal)?,
+            );
+        }
     }
     let new_clip = NewClip {
         id: clip_id,

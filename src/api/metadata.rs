@@ -19,6 +19,10 @@ pub const MAX_EXPLICIT_PAIRS: usize = 100_000;
 pub const MAX_VEHICLE_ID_LEN: usize = 128;
 /// Highest resampling rate, frames per second.
 pub const MAX_FPS: f64 = 240.0;
+/// Widest distance step, metres (beyond it consecutive dashcam frames share nothing).
+pub const MAX_EVERY_M: f64 = 1000.0;
+/// Largest `telemetry_offset_s` either way, seconds (a day: side logs are per trip).
+pub const MAX_TELEMETRY_OFFSET_S: f64 = 86_400.0;
 
 /// Camera intrinsics in pixels: either `fx, fy, cx, cy`, or `hfov_deg` alone (focal length from
 /// the frame width, principal point at the frame centre).
@@ -33,12 +37,16 @@ pub struct IntrinsicsInput {
     pub hfov_deg: Option<f64>,
 }
 
-/// Frame sampling: `fps` (videos only) or `every_nth`; omitted, every frame is used.
+/// Frame sampling: `fps` (videos only), `every_nth`, or `every_m` (videos with GPS only: a
+/// frame every so many metres travelled, stationary stretches skipped and listed in
+/// `/jobs/{id}/telemetry`); omitted, every frame is used.
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SamplingInput {
     pub fps: Option<f64>,
     pub every_nth: Option<u32>,
+    /// Metres of GPS distance between kept frames, in (0, 1000].
+    pub every_m: Option<f64>,
 }
 
 /// Pairs by frame gaps: every `stride`-th frame `i` is paired with `i + g` for `g` in
@@ -75,6 +83,10 @@ pub struct ClipMetadata {
     pub device_id: Option<String>,
     /// RFC 3339, e.g. `2026-12-13T10:00:00Z`.
     pub captured_at: Option<String>,
+    /// Clip time, seconds, of the first fix of the `telemetry` side file (negative: the log
+    /// started before the video). Omitted: from the video's creation time when that overlaps
+    /// the log, else 0.
+    pub telemetry_offset_s: Option<f64>,
 }
 
 /// A validated metadata part.
@@ -166,6 +178,21 @@ fn sampling_from_input(s: Option<SamplingInput>) -> Result<SamplingSpec, ApiErro
     let Some(s) = s else {
         return Ok(SamplingSpec::All);
     };
+    if let Some(m) = s.every_m {
+        if s.fps.is_some() || s.every_nth.is_some() {
+            return Err(ApiError::invalid(
+                "metadata.sampling",
+                "give one of fps, every_nth and every_m",
+            ));
+        }
+        if !(m.is_finite() && m > 0.0 && m <= MAX_EVERY_M) {
+            return Err(ApiError::invalid(
+                "metadata.sampling.every_m",
+                format!("must be a distance in (0, {MAX_EVERY_M}] metres (got {m})"),
+            ));
+        }
+        return Ok(SamplingSpec::EveryM(m));
+    }
     match (s.fps, s.every_nth) {
         (Some(_), Some(_)) => Err(ApiError::invalid(
             "metadata.sampling",
@@ -300,6 +327,21 @@ pub fn validate_metadata_with(
             "only for a video part; frame archives have no clock (use every_nth)",
         ));
     }
+    if matches!(sampling, SamplingSpec::EveryM(_)) && source != ClipSource::Video {
+        return Err(ApiError::invalid(
+            "metadata.sampling.every_m",
+            "only for a video part: frame archives have no clock to align GPS to (use every_nth)",
+        ));
+    }
+    let telemetry_offset_s = match raw.telemetry_offset_s {
+        Some(o) if !(o.is_finite() && o.abs() <= MAX_TELEMETRY_OFFSET_S) => {
+            return Err(ApiError::invalid(
+                "metadata.telemetry_offset_s",
+                format!("must be finite seconds within ±{MAX_TELEMETRY_OFFSET_S} (got {o})"),
+            ))
+        }
+        o => o,
+    };
     let pairs = pairs_from_input(raw.pairs)?;
     let vehicle_id = match raw.vehicle_id {
         Some(v)
@@ -324,6 +366,7 @@ pub fn validate_metadata_with(
             pairs,
             source,
             ground_truth: false,
+            telemetry_offset_s,
         },
         vehicle_id,
         captured_at,
@@ -378,5 +421,34 @@ mod tests {
         let self_pair = r#"{"intrinsics":{"hfov_deg":90},"pairs":[[0,1],[3,3]]}"#;
         assert!(message(self_pair).starts_with("metadata.pairs[1]"));
         assert!(message("not json").starts_with("metadata"));
+    }
+
+    fn video_message(json: &str) -> String {
+        validate_metadata(json.as_bytes(), ClipSource::Video)
+            .unwrap_err()
+            .message
+    }
+
+    #[test]
+    fn distance_sampling_is_validated_per_field() {
+        let ok = validate_metadata(
+            br#"{"intrinsics":{"hfov_deg":90},"sampling":{"every_m":5.0},"telemetry_offset_s":-2.5}"#,
+            ClipSource::Video,
+        )
+        .unwrap();
+        assert_eq!(ok.spec.sampling, SamplingSpec::EveryM(5.0));
+        assert_eq!(ok.spec.telemetry_offset_s, Some(-2.5));
+        for bad in ["0", "-1", "1e9"] {
+            let m = video_message(&format!(
+                r#"{{"intrinsics":{{"hfov_deg":90}},"sampling":{{"every_m":{bad}}}}}"#
+            ));
+            assert!(m.starts_with("metadata.sampling.every_m: must be"), "{m}");
+        }
+        let both = r#"{"intrinsics":{"hfov_deg":90},"sampling":{"every_m":5,"every_nth":2}}"#;
+        assert!(video_message(both).starts_with("metadata.sampling: give one of"));
+        let archive = r#"{"intrinsics":{"hfov_deg":90},"sampling":{"every_m":5}}"#;
+        assert!(message(archive).starts_with("metadata.sampling.every_m: only for a video"));
+        let offset = r#"{"intrinsics":{"hfov_deg":90},"telemetry_offset_s":1e12}"#;
+        assert!(video_message(offset).starts_with("metadata.telemetry_offset_s"));
     }
 }

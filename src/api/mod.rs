@@ -142,7 +142,11 @@ pub fn router(state: AppState) -> Router {
         );
     Router::new()
         .route("/clips/{id}", get(jobs::get_clip))
-        .route("/uploads", post(uploads::create_upload))
+        .route(
+            "/uploads",
+            post(uploads::create_upload)
+                .layer(DefaultBodyLimit::max(uploads::MAX_CREATE_BODY_BYTES)),
+        )
         .route(
             "/webhooks",
             get(webhooks::list_webhooks).post(webhooks::create_webhook),

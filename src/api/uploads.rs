@@ -2,7 +2,7 @@
 //! resume from the last acknowledged byte after any cut, commit. The protocol:
 //!
 //! ```text
-//! POST /uploads {size, sha256, part, metadata}  → 201 {id, offset: 0, …}, Location /uploads/{id}
+//! POST /uploads {size, sha256, part, metadata, telemetry?}  → 201 {id, offset: 0, …}, Location /uploads/{id}
 //! PUT  /uploads/{id}   Upload-Offset: N, body = bytes N..  [Upload-Chunk-SHA256: hex]
 //!                                               → 200 {offset: M}, Upload-Offset: M
 //! HEAD /uploads/{id} (or GET)                   → Upload-Offset: M  (where to resume)
@@ -20,6 +20,10 @@
 //! - A session with no acknowledged chunk for [`crate::ingest::UPLOAD_TTL`] expires; its bytes are
 //!   removed and it answers `410 gone`.
 //!
+//! - `telemetry` (optional) is the text of a GPX or NMEA side file, as the `telemetry` part of
+//!   `POST /clips`: kept beside the session's bytes (`crate::ingest::ChunkStore::side_path`) and
+//!   handed to the clip at commit; it goes with the session's bytes when the session ends.
+//!
 //! One writer at a time per session, across API processes: a chunk or commit takes the session in
 //! the store (`Store::lock_upload`) for the upload timeout; a second one meanwhile is `409`.
 
@@ -35,7 +39,9 @@ use utoipa::ToSchema;
 use uuid::Uuid;
 
 use super::auth::Caller;
-use super::clips::{accept_clip, created_response, resolve_metadata, Parts};
+use super::clips::{
+    accept_clip, created_response, resolve_metadata, Parts, MAX_METADATA_BYTES, MAX_TELEMETRY_BYTES,
+};
 use super::error::{ApiError, ErrorBody, ErrorCode};
 use super::metadata::ClipMetadata;
 use super::time::rfc3339_from_millis;
@@ -57,6 +63,10 @@ pub const UPLOAD_CHUNK_SHA256: &str = "upload-chunk-sha256";
 /// request it belongs to even on a slow host.
 const WRITER_GRACE: std::time::Duration = std::time::Duration::from_secs(30);
 
+/// Largest body of `POST /uploads`: the metadata and a side file, JSON-escaped (quotes and
+/// backslashes at most double a text's length).
+pub const MAX_CREATE_BODY_BYTES: usize = MAX_METADATA_BYTES + 2 * MAX_TELEMETRY_BYTES;
+
 /// Body of `POST /uploads`.
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
@@ -71,6 +81,9 @@ pub struct CreateUpload {
     /// As the `metadata` part of `POST /clips`; validated now and again at commit.
     #[schema(value_type = ClipMetadata)]
     pub metadata: serde_json::Value,
+    /// The text of a GPX or NMEA side file (at most 16 MiB), as the `telemetry` part of
+    /// `POST /clips`; videos only.
+    pub telemetry: Option<String>,
 }
 
 /// A resumable upload session.
@@ -260,8 +273,31 @@ pub async fn create_upload(
         UploadPart::Frames => ClipSource::Zip,
     };
     resolve_metadata(&state, &caller, &metadata, source).await?;
+    let id = UploadId::new();
+    let chunks = ChunkStore::of(&state.blobs);
+    if let Some(text) = &request.telemetry {
+        if text.len() > MAX_TELEMETRY_BYTES {
+            return Err(ApiError::new(
+                ErrorCode::PayloadTooLarge,
+                format!(
+                    "telemetry: {} bytes, larger than {MAX_TELEMETRY_BYTES} bytes",
+                    text.len()
+                ),
+            ));
+        }
+        if part != UploadPart::Video {
+            return Err(ApiError::invalid(
+                "telemetry",
+                "only with a video part: frame archives have no clock to align GPS to",
+            ));
+        }
+        chunks
+            .put_side_file(id, text.as_bytes())
+            .await
+            .map_err(ingest_error)?;
+    }
     let new = NewUpload {
-        id: UploadId::new(),
+        id,
         fleet: caller.fleet(),
         part,
         size: request.size,
@@ -269,7 +305,13 @@ pub async fn create_upload(
         metadata: request.metadata,
         expires_at: state.store.now().plus(UPLOAD_TTL),
     };
-    let session = state.store.create_upload(&new).await?;
+    let session = match state.store.create_upload(&new).await {
+        Ok(session) => session,
+        Err(e) => {
+            let _ = chunks.remove(id).await;
+            return Err(e.into());
+        }
+    };
     let mut response = session_response(StatusCode::CREATED, &session);
     let location =
         HeaderValue::from_str(&format!("/uploads/{}", session.id)).map_err(ApiError::internal)?;
@@ -528,6 +570,7 @@ async fn commit_taken(
         clip_sha256: digest,
         metadata: Some(serde_json::to_vec(&session.metadata).map_err(ApiError::internal)?),
         ground_truth: None,
+        telemetry: chunks.read_side_file(id).await.map_err(ingest_error)?,
     };
     match accept_clip(state, caller, parts, Some(format!("upload:{id}"))).await {
         Ok(created) => {

@@ -171,8 +171,14 @@ pub struct PairPoseView {
     pub status: String,
     /// Null when the pair failed.
     pub pose: Option<PoseView>,
-    /// The regressor's motion prior; null until a regressor exists.
+    /// The motion prior the estimate used (see `prior_source`); null without one.
     pub prior: Option<PoseView>,
+    /// Which prior that was: `none`, `regressor`, `telemetry` (gyro + GPS) or `combined` (gyro
+    /// rotation + regressor translation); null for pairs estimated before telemetry existed.
+    pub prior_source: Option<String>,
+    /// GPS distance travelled between the two frames, metres: the pair's metric scale (`pose`
+    /// keeps a unit translation). Null without GPS on both frames.
+    pub scale_m: Option<f64>,
     /// In [0, 1]: the hypothesis scorer's predicted quality of the pose when it ran, else the
     /// inlier ratio.
     pub confidence: f64,
@@ -198,6 +204,8 @@ impl PairPoseView {
             .to_string(),
             pose: record.pose.as_ref().map(PoseView::new),
             prior: record.prior.as_ref().map(PoseView::new),
+            prior_source: record.prior_source.clone(),
+            scale_m: record.scale_m.filter(|m| m.is_finite()),
             confidence: record.confidence,
             low_confidence: record.is_low_confidence(),
             num_inliers: record.num_inliers,

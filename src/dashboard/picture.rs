@@ -17,10 +17,10 @@ use crate::blobs::{BlobError, BlobKey, Blobs};
 use crate::domain::spec::MatchRecord;
 use crate::domain::{Clip, JobId};
 use crate::geometry::{Intrinsics, RelativePose};
-use crate::pipeline::decode::{decode_clip, DecodeError, DecodeLimits};
+use crate::pipeline::decode::{DecodeError, DecodeLimits};
 use crate::pipeline::image_io::load_gray;
 use crate::pipeline::PipelineError;
-use crate::worker::tasks::{clip_spec, sampling_of};
+use crate::worker::tasks::{clip_spec, decode_sampled};
 
 /// Extension of the kept frames.
 const FRAME_EXT: &str = "png";
@@ -128,7 +128,7 @@ fn keep_frames(
     let result = (|| {
         let source = blobs.path(&BlobKey::clip_file(clip.id, crate::domain::spec::CLIP_FILE));
         let frames =
-            decode_clip(&source, sampling_of(&spec), &scratch, limits).map_err(|source| {
+            decode_sampled(blobs, job, &source, &spec, &scratch, limits).map_err(|source| {
                 PictureError::Decode {
                     clip: clip.id.to_string(),
                     source,

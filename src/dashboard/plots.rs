@@ -352,6 +352,8 @@ mod tests {
             status: "ok".into(),
             pose: Some(PoseView::new(&pose)),
             prior: None,
+            prior_source: None,
+            scale_m: None,
             confidence,
             low_confidence: confidence < crate::domain::spec::LOW_CONFIDENCE_BELOW,
             num_inliers: 10,

@@ -34,16 +34,23 @@ pub enum SamplingSpec {
     All,
     EveryNth(u32),
     Fps(f64),
+    /// A frame each time the GPS distance travelled since the last kept frame reaches this many
+    /// metres (videos with GPS only); stationary stretches are skipped and listed. Which source
+    /// frames were kept is known only once prepare has read the clip's GPS: it stores them in
+    /// the job's telemetry record (`telemetry::DistanceSampling::kept_source_frames`).
+    EveryM(f64),
 }
 
 impl SamplingSpec {
     /// Source frame (line of a ground-truth file) of sampled frame `k`; `None` under fps
-    /// resampling, where a sampled frame has no single source.
-    pub fn source_index(&self, k: usize) -> Option<usize> {
+    /// resampling, where a sampled frame has no single source. Distance sampling reads it from
+    /// `kept`, the source frames prepare kept (ignored by the other policies).
+    pub fn source_index(&self, k: usize, kept: &[u32]) -> Option<usize> {
         match *self {
             SamplingSpec::All => Some(k),
             SamplingSpec::EveryNth(n) => Some(k * n.max(1) as usize),
             SamplingSpec::Fps(_) => None,
+            SamplingSpec::EveryM(_) => kept.get(k).map(|&s| s as usize),
         }
     }
 }
@@ -143,6 +150,8 @@ pub enum ClipSource {
 pub const CLIP_FILE: &str = "clip";
 /// File name of the uploaded ground truth inside a clip's blob directory.
 pub const GROUND_TRUTH_FILE: &str = "ground_truth.txt";
+/// File name of a GPX or NMEA side file uploaded with the clip (the `telemetry` part).
+pub const TELEMETRY_SIDE_FILE: &str = "telemetry_side";
 
 /// The validated upload: everything the worker needs besides the clip's files.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -153,6 +162,10 @@ pub struct ClipSpec {
     pub source: ClipSource,
     /// A KITTI `poses.txt` was uploaded with the clip (line k = source frame k).
     pub ground_truth: bool,
+    /// Clip time, seconds, of the first fix of a GPX/NMEA side file ([`TELEMETRY_SIDE_FILE`]);
+    /// `None`: aligned from the container's creation time when that overlaps, else 0.
+    #[serde(default)]
+    pub telemetry_offset_s: Option<f64>,
 }
 
 /// One planned pair: its position in the job's pair list and its two sampled frames.

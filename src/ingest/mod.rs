@@ -4,7 +4,9 @@
 //! and `blobs`.
 //!
 //! Invariants:
-//! - a session's bytes are one file, `uploads/{upload_id}.bin`; its name comes from the id;
+//! - a session's bytes are one file, `uploads/{upload_id}.bin`; its name comes from the id; an
+//!   optional side file declared at creation (GPX/NMEA) is `uploads/{upload_id}.side`, written
+//!   before the session row exists and removed with the bytes;
 //! - bytes before the session's acknowledged offset are fsynced before the store acknowledges
 //!   them ([`ChunkWriter::finish`] → `Store::ack_upload`), so an acknowledged byte survives a
 //!   crash; bytes after it (a writer that died mid-chunk) are cut off by the next writer
@@ -81,6 +83,35 @@ impl ChunkStore {
         self.root.join(format!("{id}.bin"))
     }
 
+    /// Where a session's side file (GPX/NMEA declared at creation) is.
+    pub fn side_path(&self, id: UploadId) -> PathBuf {
+        self.root.join(format!("{id}.side"))
+    }
+
+    /// Writes a session's side file (fsynced: the session row that names it comes after).
+    pub async fn put_side_file(&self, id: UploadId, bytes: &[u8]) -> Result<(), IngestError> {
+        tokio::fs::create_dir_all(&self.root)
+            .await
+            .map_err(io("create directory", &self.root))?;
+        let path = self.side_path(id);
+        let mut file = tokio::fs::File::create(&path)
+            .await
+            .map_err(io("create", &path))?;
+        file.write_all(bytes).await.map_err(io("write", &path))?;
+        file.sync_all().await.map_err(io("fsync", &path))?;
+        Ok(())
+    }
+
+    /// A session's side file, `None` when it has none.
+    pub async fn read_side_file(&self, id: UploadId) -> Result<Option<Vec<u8>>, IngestError> {
+        let path = self.side_path(id);
+        match tokio::fs::read(&path).await {
+            Ok(bytes) => Ok(Some(bytes)),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(io("read", &path)(e)),
+        }
+    }
+
     /// Opens the session's file to append a chunk at `offset` (the acknowledged offset): anything
     /// after it, left by a writer that died mid-chunk, is cut off first.
     pub async fn begin_chunk(&self, id: UploadId, offset: u64) -> Result<ChunkWriter, IngestError> {
@@ -133,13 +164,17 @@ impl ChunkStore {
         Ok((sha.finalize().into(), len))
     }
 
-    /// Deletes a session's bytes; missing is fine.
+    /// Deletes a session's bytes and side file; missing is fine.
     pub async fn remove(&self, id: UploadId) -> Result<(), IngestError> {
-        let path = self.path(id);
-        match tokio::fs::remove_file(&path).await {
-            Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(io("remove", &path)(e)),
-            _ => Ok(()),
+        for path in [self.path(id), self.side_path(id)] {
+            match tokio::fs::remove_file(&path).await {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                    return Err(io("remove", &path)(e))
+                }
+                _ => {}
+            }
         }
+        Ok(())
     }
 }
 

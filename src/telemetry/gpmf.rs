@@ -2,8 +2,10 @@
 //! Each KLV is a 4-byte key, a 1-byte type, a 1-byte structure size and a 2-byte repeat count,
 //! big-endian, data padded to 4 bytes; type 0 nests (`DEVC` → `STRM` → entries). A stream's
 //! `SCAL` divides its values (one divisor, or one per element), `TYPE` describes complex (`?`)
-//! structures (GPS9). Read here: GPS5 and GPS9 (with GPSF fix and GPSP precision), ACCL, GYRO;
-//! other streams (MAGN, GRAV, CORI, …) are listed as ignored. Samples of a stream are spread
+//! structures (GPS9). Read here: GPS5 and GPS9 (with GPSF fix and GPSP precision), ACCL, GYRO
+//! (in sensor channels, with the stream's `ORIN` axis order recorded: `ImuToCamera` maps them),
+//! GRAV (the camera's fused gravity direction, kept to check that mapping); other streams (MAGN,
+//! CORI, …) are listed as ignored. Samples of a stream are spread
 //! uniformly over their payload's time span (what gopro/gpmf-parser does too). Format reference:
 //! the gopro/gpmf-parser README.
 
@@ -225,7 +227,7 @@ fn stream(
                         .to_owned(),
                 )
             }
-            b"GPS5" | b"GPS9" | b"ACCL" | b"GYRO" => s.data = Some(klv),
+            b"GPS5" | b"GPS9" | b"ACCL" | b"GYRO" | b"GRAV" => s.data = Some(klv),
             key if klv.repeat > 1
                 && key.iter().all(u8::is_ascii_uppercase)
                 && !is_metadata_key(key) =>
@@ -262,10 +264,10 @@ fn stream(
             }
         }
         key => {
-            let target = if key == b"ACCL" {
-                &mut out.accel
-            } else {
-                &mut out.gyro
+            let target = match key {
+                b"ACCL" => &mut out.accel,
+                b"GRAV" => &mut out.gravity,
+                _ => &mut out.gyro,
             };
             for (k, v) in values.iter().enumerate().filter(|(_, v)| v.len() >= 3) {
                 target.push(ImuSample {
@@ -273,7 +275,7 @@ fn stream(
                     xyz: [v[0], v[1], v[2]],
                 });
             }
-            if let (Some(orin), None) = (&s.orientation, &out.imu_axes) {
+            if let (Some(orin), None, false) = (&s.orientation, &out.imu_axes, key == b"GRAV") {
                 out.imu_axes = Some(orin.clone());
             }
         }

@@ -9,13 +9,18 @@
 //!                                              └─ camm (below) ───┼─► Telemetry {gps, accel, gyro}
 //! track.gpx / log.nmea ─ sidecar.rs ─────────────────────────────┘        │
 //!      frame times ─► align_to_frames ─► FrameTelemetry per frame (GPS fix, gyro ΔR, distance)
-//!                        ├─► sample_by_distance + stationary stretches
+//!                        ├─► plan_distance_sampling (every_m) + stationary stretches
 //!                        ├─► prior.rs: gyro ΔR + GPS distance → coarse (R, t), metric scale
 //!                        └─► geojson_track
 //! ```
 //!
 //! Never fatal: [`read_clip_telemetry`] answers a [`TelemetryReport`] whose `telemetry` is `None`
-//! and whose `warnings` say why when a file has none, an unknown kind, or a broken one.
+//! and whose `warnings` say why when a file has none, an unknown kind, or a broken one; a side
+//! file is merged by [`load_clip_telemetry`] under the same rule.
+//!
+//! Axes: IMU values leave this module in the camera frame (x right, y down, z forward), mapped
+//! by [`ImuToCamera::for_telemetry`]: GPMF from its `ORIN` axis order (or the HERO5–7 default),
+//! CAMM as written (its spec's camera axes; not checked against a real file here).
 
 pub mod gpmf;
 pub mod mp4;
@@ -36,6 +41,11 @@ pub const MIN_STATIONARY_S: f64 = 2.0;
 pub const EARTH_RADIUS_M: f64 = 6_371_008.8;
 /// GPS fixes worse than this (GPMF fix < 2, i.e. none) are not used for distance or scale.
 pub const MIN_FIX: u8 = 2;
+/// Under distance sampling, where GPS has a gap (tunnel, no fix) one frame is kept per this
+/// many seconds of video instead, so the gap is never a hole in the trajectory.
+pub const DISTANCE_FALLBACK_S: f64 = 1.0;
+/// Seconds between 1904-01-01 (MP4 `mvhd` epoch) and 1970-01-01.
+const MP4_EPOCH_TO_UNIX_S: f64 = 2_082_844_800.0;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TelemetryError {
@@ -94,8 +104,18 @@ pub struct Telemetry {
     pub gps: Vec<GpsSample>,
     pub accel: Vec<ImuSample>,
     pub gyro: Vec<ImuSample>,
-    /// GPMF `ORIN`: the order of the camera axes the IMU values are in (e.g. `ZXY`).
+    /// GPMF `ORIN`: the camera-body axis of each IMU channel, lower case negated (`XzY` on the
+    /// MAX: channel 0 = X, channel 1 = −Z, channel 2 = Y). `accel`/`gyro` stay in these sensor
+    /// channels; [`ImuToCamera::for_telemetry`] maps them.
     pub imu_axes: Option<String>,
+    /// GPMF `GRAV`: the camera's own fused gravity direction (unit vectors, as the camera writes
+    /// them; on the MAX in image axes x right, y down, z forward, which ACCL confirms).
+    #[serde(default)]
+    pub gravity: Vec<ImuSample>,
+    /// Unix time (UTC seconds) of `t = 0`, when the source has absolute times (GPX, NMEA with
+    /// dates); aligns a side file to a clip.
+    #[serde(default)]
+    pub start_unix_s: Option<f64>,
     /// Streams present but not read (MAGN, GRAV, CORI, …).
     pub ignored_streams: Vec<String>,
     /// What was broken and skipped.
@@ -110,6 +130,8 @@ impl Telemetry {
             accel: Vec::new(),
             gyro: Vec::new(),
             imu_axes: None,
+            gravity: Vec::new(),
+            start_unix_s: None,
             ignored_streams: Vec::new(),
             warnings: Vec::new(),
         }
@@ -138,6 +160,8 @@ impl Telemetry {
         self.gps.iter_mut().for_each(|g| g.t += offset_s);
         self.accel.iter_mut().for_each(|s| s.t += offset_s);
         self.gyro.iter_mut().for_each(|s| s.t += offset_s);
+        self.gravity.iter_mut().for_each(|s| s.t += offset_s);
+        self.start_unix_s = self.start_unix_s.map(|t| t - offset_s);
         self
     }
 
@@ -304,9 +328,11 @@ pub struct FrameTelemetry {
     /// GPS interpolated linearly to `t` (nearest fix's fix quality and DOP); `None` outside
     /// the GPS record or when the bracketing fixes are more than [`MAX_GPS_GAP_S`] apart.
     pub gps: Option<GpsSample>,
-    /// Mean gyroscope reading since the previous frame, rad/s (sensor axes).
+    /// Mean gyroscope reading since the previous frame, rad/s, camera axes (x right, y down,
+    /// z forward).
     pub gyro: Option<[f64; 3]>,
-    /// Mean accelerometer reading since the previous frame, m/s².
+    /// Mean accelerometer reading (specific force: `-g` at rest, so about (0, −9.8, 0) for a
+    /// level camera) since the previous frame, m/s², camera axes.
     pub accel: Option<[f64; 3]>,
     /// `R_k_{k-1}` integrated from the gyro (camera axes), quaternion w, x, y, z.
     pub rotation_from_prev_wxyz: Option<[f64; 4]>,
@@ -315,6 +341,10 @@ pub struct FrameTelemetry {
     /// GPS speed below [`STATIONARY_SPEED_MPS`] within a stretch of at least
     /// [`MIN_STATIONARY_S`].
     pub stationary: bool,
+    /// The video frame this sampled frame is (absent in records from before distance sampling
+    /// and under fps resampling).
+    #[serde(default)]
+    pub source_frame: Option<u32>,
 }
 
 /// Widest gap between GPS fixes that is interpolated across, seconds.
@@ -327,6 +357,68 @@ pub struct ImuToCamera(pub nalgebra::Matrix3<f64>);
 impl Default for ImuToCamera {
     fn default() -> Self {
         Self(nalgebra::Matrix3::identity())
+    }
+}
+
+/// IMU channel order of GoPro cameras that write no `ORIN` (HERO5–7): the HERO5's ACCL stream
+/// names its channels "up/down, right/left, forward/back" (Z, X, Y; gopro/gpmf-parser documents
+/// the same order).
+pub const GOPRO_DEFAULT_ORIN: &str = "ZXY";
+
+/// GoPro camera-body axes (the letters of `ORIN`) in the camera frame (x right, y down,
+/// z forward): X = −x (left), Y = −z (out of the back), Z = −y (up); row k = the camera axis k
+/// as body coordinates, so `camera = GOPRO_BODY_TO_CAMERA · body`. Measured on the shared MAX
+/// clip, not taken from a document: its ORIN-mapped accelerometer agrees with the camera's own
+/// GRAV vector, and over its last 0.5 s the gyro's yaw and pitch have the signs and sizes of the
+/// image motion (content pans left by ~10 px/frame while the gyro turns right ~1.6°/frame);
+/// see README "Fleet ingestion".
+const GOPRO_BODY_TO_CAMERA: [[f64; 3]; 3] = [[-1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, -1.0, 0.0]];
+
+impl ImuToCamera {
+    /// From a GPMF `ORIN` string: character k names the camera-body axis (X, Y, Z; lower case
+    /// negated) of IMU channel k. `None` when it is not a signed permutation of XYZ.
+    pub fn from_gpmf_orin(orin: &str) -> Option<Self> {
+        let letters: Vec<char> = orin.chars().collect();
+        if letters.len() != 3 {
+            return None;
+        }
+        let mut body_from_sensor = nalgebra::Matrix3::zeros();
+        let mut seen = [false; 3];
+        for (channel, c) in letters.iter().enumerate() {
+            let axis = match c.to_ascii_uppercase() {
+                'X' => 0,
+                'Y' => 1,
+                'Z' => 2,
+                _ => return None,
+            };
+            if std::mem::replace(&mut seen[axis], true) {
+                return None;
+            }
+            body_from_sensor[(axis, channel)] = if c.is_ascii_uppercase() { 1.0 } else { -1.0 };
+        }
+        let camera_from_body = nalgebra::Matrix3::from_fn(|r, c| GOPRO_BODY_TO_CAMERA[r][c]);
+        Some(Self(camera_from_body * body_from_sensor))
+    }
+
+    /// The mapping for a parsed source: GPMF by its `ORIN` (or [`GOPRO_DEFAULT_ORIN`]), other
+    /// sources as written. Also says which order was applied and why, for the report.
+    pub fn for_telemetry(t: &Telemetry) -> (Self, Option<String>) {
+        if t.source != TelemetrySource::Gpmf || (t.accel.is_empty() && t.gyro.is_empty()) {
+            return (Self::default(), None);
+        }
+        let orin = t.imu_axes.as_deref().unwrap_or(GOPRO_DEFAULT_ORIN);
+        match Self::from_gpmf_orin(orin) {
+            Some(m) => (m, Some(orin.to_owned())),
+            None => (
+                Self::from_gpmf_orin(GOPRO_DEFAULT_ORIN).unwrap_or_default(),
+                Some(GOPRO_DEFAULT_ORIN.to_owned()),
+            ),
+        }
+    }
+
+    fn apply(&self, v: [f64; 3]) -> [f64; 3] {
+        let c = self.0 * Vector3::from(v);
+        [c.x, c.y, c.z]
     }
 }
 
@@ -418,13 +510,14 @@ pub fn align_to_frames(
             frame: k as u32,
             t: time,
             gps,
-            gyro: mean(&t.gyro, window, time),
-            accel: mean(&t.accel, window, time),
+            gyro: mean(&t.gyro, window, time).map(|v| axes.apply(v)),
+            accel: mean(&t.accel, window, time).map(|v| axes.apply(v)),
             rotation_from_prev_wxyz: prev
                 .and_then(|p| integrate_gyro(&t.gyro, p, time, axes))
                 .map(|q| [q.w, q.i, q.j, q.k]),
             distance_from_prev_m: distance,
             stationary: false,
+            source_frame: None,
         });
     }
     flag_stationary(&mut out);
@@ -535,14 +628,24 @@ pub const TELEMETRY_FILE: &str = "telemetry.json";
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ClipTelemetry {
     pub source: Option<TelemetrySource>,
+    /// Where the GPS came from when not from `source` (a GPX/NMEA side file).
+    #[serde(default)]
+    pub gps_source: Option<TelemetrySource>,
     pub gps_samples: usize,
     pub accel_samples: usize,
     pub gyro_samples: usize,
+    /// The GPMF axis order applied to ACCL/GYRO (`ORIN`, or the default for cameras without).
+    #[serde(default)]
+    pub imu_axes: Option<String>,
     pub warnings: Vec<String>,
     pub ignored_streams: Vec<String>,
     pub frames: Vec<FrameTelemetry>,
     /// `[first, last]` sampled frames of each stationary stretch.
     pub stationary: Vec<[u32; 2]>,
+    /// Under `sampling.every_m`: which video frames were kept and which were skipped as
+    /// stationary.
+    #[serde(default)]
+    pub distance_sampling: Option<DistanceSampling>,
 }
 
 impl ClipTelemetry {
@@ -552,6 +655,94 @@ impl ClipTelemetry {
             .iter()
             .any(|f| f.gps.is_some() || f.rotation_from_prev_wxyz.is_some())
     }
+}
+
+/// Frames skipped by distance sampling, in video frames, and why (`stationary`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SkippedFrames {
+    pub first_source_frame: u32,
+    pub last_source_frame: u32,
+    pub reason: String,
+}
+
+/// The outcome of `sampling.every_m` on one clip.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DistanceSampling {
+    pub every_m: f64,
+    /// Frames of the video.
+    pub source_frames: u32,
+    /// Video frame of each sampled frame (sampled frame k = `kept_source_frames[k]`).
+    pub kept_source_frames: Vec<u32>,
+    /// Stationary stretches (never kept, except a clip's first frame).
+    pub skipped: Vec<SkippedFrames>,
+    /// Frames kept by the [`DISTANCE_FALLBACK_S`] rule inside GPS gaps.
+    pub kept_without_gps: u32,
+}
+
+/// Why distance sampling cannot run on a clip.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SamplingError {
+    #[error(
+        "sampling.every_m measures distance with GPS, and the clip has none usable ({why}); \
+         upload a GPX/NMEA `telemetry` part with the clip, or sample by every_nth or fps"
+    )]
+    NoGps { why: String },
+    #[error("sampling.every_m: the video's frame times cannot be read from its sample table")]
+    NoFrameTimes,
+}
+
+/// Plans `sampling.every_m` over the video frames at `source_times`: the first frame, then a
+/// frame each time the GPS distance since the last kept one reaches `every_m`; stationary
+/// stretches are skipped and listed; inside GPS gaps one frame per [`DISTANCE_FALLBACK_S`].
+pub fn plan_distance_sampling(
+    telemetry: Option<&Telemetry>,
+    source_times: &[f64],
+    every_m: f64,
+    no_gps_why: &str,
+) -> Result<DistanceSampling, SamplingError> {
+    if source_times.is_empty() {
+        return Err(SamplingError::NoFrameTimes);
+    }
+    let t = telemetry
+        .filter(|t| !t.gps.is_empty())
+        .ok_or_else(|| SamplingError::NoGps {
+            why: no_gps_why.to_owned(),
+        })?;
+    let (axes, _) = ImuToCamera::for_telemetry(t);
+    let frames = align_to_frames(t, source_times, &axes);
+    if frames.iter().all(|f| f.gps.is_none()) {
+        return Err(SamplingError::NoGps {
+            why: "no GPS fix falls inside the video's time span".into(),
+        });
+    }
+    let span = source_times[source_times.len() - 1] - source_times[0];
+    let rate = if span > 0.0 {
+        (source_times.len() - 1) as f64 / span
+    } else {
+        1.0
+    };
+    let fallback_every = (rate * DISTANCE_FALLBACK_S).round().max(1.0) as u32;
+    let kept = sample_by_distance(&frames, every_m, fallback_every);
+    let kept_without_gps = kept
+        .iter()
+        .skip(1)
+        .filter(|&&k| frames[k as usize].distance_from_prev_m.is_none())
+        .count() as u32;
+    let skipped = stationary_stretches(&frames)
+        .into_iter()
+        .map(|[a, b]| SkippedFrames {
+            first_source_frame: a,
+            last_source_frame: b,
+            reason: "stationary".into(),
+        })
+        .collect();
+    Ok(DistanceSampling {
+        every_m,
+        source_frames: source_times.len() as u32,
+        kept_source_frames: kept,
+        skipped,
+        kept_without_gps,
+    })
 }
 
 /// Presentation times of the video track's frames, seconds (constant-rate clips: the k-th
@@ -564,27 +755,154 @@ pub fn video_frame_times(path: &Path) -> Option<Vec<f64>> {
     Some(video.samples.iter().map(|s| s.start_s).collect())
 }
 
-/// Reads, aligns and summarises a video clip's telemetry for frames at `frame_times`.
-pub fn clip_telemetry(path: &Path, frame_times: &[f64]) -> ClipTelemetry {
-    let report = read_clip_telemetry(path);
-    let (source, counts, ignored, frames) = match &report.telemetry {
-        Some(t) => (
-            Some(t.source),
-            (t.gps.len(), t.accel.len(), t.gyro.len()),
-            t.ignored_streams.clone(),
-            align_to_frames(t, frame_times, &ImuToCamera::default()),
+/// The container's creation time (`mvhd`), Unix seconds; `None` when absent or zero. Cameras
+/// often write local time here, so it aligns a side file only when the result overlaps.
+pub fn video_creation_unix_s(path: &Path) -> Option<f64> {
+    let mut file = std::io::BufReader::new(std::fs::File::open(path).ok()?);
+    let moov = mp4::read_moov(&mut file).ok()?;
+    mp4::creation_time(&moov)
+        .filter(|&t| t > 0)
+        .map(|t| t as f64 - MP4_EPOCH_TO_UNIX_S)
+}
+
+/// A clip's telemetry from all its sources, before alignment to frames.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoadedTelemetry {
+    pub telemetry: Option<Telemetry>,
+    /// Set when the GPS came from a side file.
+    pub gps_source: Option<TelemetrySource>,
+    pub warnings: Vec<String>,
+}
+
+/// Reads the clip's own telemetry (GPMF/CAMM) and, when given, a GPX/NMEA side file
+/// (`side_file`, the uploaded bytes). The side file's GPS replaces the clip's (it was sent on
+/// purpose); the clip's IMU stays. Its time axis: fix 0 at clip time `offset_s` when given, else
+/// `side start − mvhd creation time` when that puts the log over the video, else 0 (both assumed
+/// started together; a warning says so). A broken or unknown side file is a warning.
+pub fn load_clip_telemetry(
+    clip: &Path,
+    side_file: Option<&[u8]>,
+    offset_s: Option<f64>,
+) -> LoadedTelemetry {
+    let report = read_clip_telemetry(clip);
+    let mut warnings = report.warnings;
+    let mut telemetry = report.telemetry;
+    let mut gps_source = None;
+    if let Some(bytes) = side_file {
+        match sidecar::parse_side_file(bytes) {
+            Err(e) => warnings.push(format!("telemetry side file: {e}; ignored")),
+            Ok(side) => {
+                warnings.extend(
+                    side.warnings
+                        .iter()
+                        .map(|w| format!("telemetry side file: {w}")),
+                );
+                let duration = video_frame_times(clip)
+                    .and_then(|t| t.last().copied())
+                    .unwrap_or(0.0);
+                let (offset, why) =
+                    side_offset(&side, offset_s, video_creation_unix_s(clip), duration);
+                if let Some(why) = why {
+                    warnings.push(why);
+                }
+                let source = side.source;
+                let side = side.shifted(offset);
+                match &mut telemetry {
+                    Some(t) => {
+                        if !t.gps.is_empty() {
+                            warnings.push(format!(
+                                "the clip's own {} GPS fixes were replaced by the side file's {}",
+                                t.gps.len(),
+                                side.gps.len()
+                            ));
+                        }
+                        t.gps = side.gps;
+                    }
+                    None => telemetry = Some(side),
+                }
+                gps_source = Some(source);
+            }
+        }
+    }
+    LoadedTelemetry {
+        telemetry,
+        gps_source,
+        warnings,
+    }
+}
+
+/// Clip time of a side file's first fix, and a note when it was assumed rather than known.
+fn side_offset(
+    side: &Telemetry,
+    explicit: Option<f64>,
+    clip_start_unix_s: Option<f64>,
+    clip_duration_s: f64,
+) -> (f64, Option<String>) {
+    if let Some(o) = explicit {
+        return (o, None);
+    }
+    let last = side.gps.last().map_or(0.0, |g| g.t);
+    match (side.start_unix_s, clip_start_unix_s) {
+        (Some(file), Some(clip)) => {
+            let offset = file - clip;
+            // The log must overlap the video: [offset, offset + last] meets [0, duration].
+            if offset <= clip_duration_s && offset + last >= 0.0 {
+                (offset, None)
+            } else {
+                (
+                    0.0,
+                    Some(format!(
+                        "telemetry side file: its times are {offset:.0} s from the video's creation                          time (cameras often write local time there), so it is aligned by its                          first fix at clip time 0; set metadata.telemetry_offset_s to override"
+                    )),
+                )
+            }
+        }
+        _ => (
+            0.0,
+            Some(
+                "telemetry side file: no absolute times to align by, so its first fix is taken                  as clip time 0; set metadata.telemetry_offset_s to override"
+                    .into(),
+            ),
         ),
-        None => (None, (0, 0, 0), Vec::new(), Vec::new()),
+    }
+}
+
+/// Aligns loaded telemetry to frames at `frame_times` (NaN: unknown) and summarises it.
+/// `source_frames[k]` is the video frame of sampled frame k, when known.
+pub fn clip_telemetry(
+    loaded: &LoadedTelemetry,
+    frame_times: &[f64],
+    source_frames: &[Option<u32>],
+) -> ClipTelemetry {
+    let (source, counts, ignored, imu_axes, mut frames) = match &loaded.telemetry {
+        Some(t) => {
+            let (axes, applied) = ImuToCamera::for_telemetry(t);
+            (
+                Some(t.source),
+                (t.gps.len(), t.accel.len(), t.gyro.len()),
+                t.ignored_streams.clone(),
+                applied,
+                align_to_frames(t, frame_times, &axes),
+            )
+        }
+        None => (None, (0, 0, 0), Vec::new(), None, Vec::new()),
     };
+    frames
+        .iter_mut()
+        .zip(source_frames)
+        .for_each(|(f, s)| f.source_frame = *s);
     ClipTelemetry {
         source,
+        gps_source: loaded.gps_source,
         gps_samples: counts.0,
         accel_samples: counts.1,
         gyro_samples: counts.2,
-        warnings: report.warnings,
+        imu_axes,
+        warnings: loaded.warnings.clone(),
         ignored_streams: ignored,
         stationary: stationary_stretches(&frames),
         frames,
+        distance_sampling: None,
     }
 }
 

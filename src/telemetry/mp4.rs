@@ -1,5 +1,5 @@
 //! Just enough ISO-BMFF (MP4/MOV) to find timed metadata tracks and read their samples: box
-//! headers, `moov/trak/mdia/{mdhd,hdlr,minf/stbl/{stsd,stts,stsc,stsz,stco,co64}}`. The `moov`
+//! headers, `moov/mvhd` (creation time), `moov/trak/mdia/{mdhd,hdlr,minf/stbl/{stsd,stts,stsc,stsz,stco,co64}}`. The `moov`
 //! box is read whole (bounded by [`MAX_MOOV_BYTES`]); samples are read one by one with seeks, so
 //! a multi-gigabyte clip is never held in memory.
 
@@ -190,6 +190,19 @@ pub fn read_moov<R: Read + Seek>(file: &mut R) -> Result<Vec<u8>, TelemetryError
         ));
     }
     Err(TelemetryError::NotMp4)
+}
+
+/// `mvhd` creation time: seconds since 1904-01-01 (as written; many cameras use local time).
+pub fn creation_time(moov: &[u8]) -> Option<u64> {
+    let mvhd = child(moov, b"mvhd").ok()??;
+    let mut c = Be::new(mvhd);
+    let version = c.u8("mvhd version").ok()?;
+    c.take(3, "mvhd flags").ok()?;
+    if version == 1 {
+        c.u64("mvhd creation").ok()
+    } else {
+        c.u32("mvhd creation").ok().map(u64::from)
+    }
 }
 
 /// Every track of a `moov` body.

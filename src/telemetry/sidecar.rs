@@ -1,9 +1,9 @@
 //! Side files next to a clip: GPX tracks (`<trkpt lat lon><ele/><time/><speed/></trkpt>`) and
 //! NMEA 0183 logs (`$..RMC` for position, speed and validity; `$..GGA` for fix quality, HDOP and
-//! altitude). Times become seconds from the first fix, so they align with the clip's start when
-//! the recorder started both together; an explicit offset can shift them (`Telemetry::shifted`).
-//! Bad lines and points are reported in `warnings` and skipped; a file with no usable fix is an
-//! error.
+//! altitude). Times become seconds from the first fix, with the fix's absolute UTC time kept in
+//! `Telemetry::start_unix_s` (GPX times; NMEA RMC time + date), so `super::load_clip_telemetry`
+//! can place them on the clip's time axis. Bad lines and points are reported in `warnings` and
+//! skipped; a file with no usable fix, or one that is neither format, is an error.
 
 use super::{GpsSample, Telemetry, TelemetryError, TelemetrySource};
 
@@ -49,6 +49,34 @@ fn days_from_civil(y: i64, m: i64, d: i64) -> i64 {
     era * 146_097 + doe - 719_468
 }
 
+/// Longest side file accepted, bytes (a 1 Hz GPX log at ~120 bytes a point: ~38 hours).
+pub const MAX_SIDE_FILE_BYTES: usize = 16 << 20;
+
+/// Parses an uploaded side file, GPX or NMEA, told apart by its content (never its name): XML
+/// with `<gpx` or `<trkpt` is GPX, a line starting with `$` is NMEA.
+pub fn parse_side_file(bytes: &[u8]) -> Result<Telemetry, TelemetryError> {
+    let text = std::str::from_utf8(bytes).map_err(|e| TelemetryError::Malformed {
+        what: format!(
+            "not UTF-8 text (byte {}), so neither GPX nor NMEA",
+            e.valid_up_to()
+        ),
+    })?;
+    let head = &text[..text.len().min(4096)];
+    if head.contains("<gpx") || head.contains("<trkpt") {
+        parse_gpx(text)
+    } else if text
+        .lines()
+        .take(50)
+        .any(|l| l.trim_start().starts_with('$'))
+    {
+        parse_nmea(text)
+    } else {
+        Err(TelemetryError::Malformed {
+            what: "neither GPX (no <gpx>/<trkpt>) nor NMEA (no line starting with $)".into(),
+        })
+    }
+}
+
 /// Parses a GPX file's track points.
 pub fn parse_gpx(text: &str) -> Result<Telemetry, TelemetryError> {
     let mut out = Telemetry::new(TelemetrySource::Gpx);
@@ -70,6 +98,7 @@ pub fn parse_gpx(text: &str) -> Result<Telemetry, TelemetryError> {
             continue;
         };
         let t0 = *t0.get_or_insert(t);
+        out.start_unix_s.get_or_insert(t0);
         out.gps.push(GpsSample {
             t: t - t0,
             lat,
@@ -192,6 +221,11 @@ pub fn parse_nmea(text: &str) -> Result<Telemetry, TelemetryError> {
             what: "nmea: no valid RMC sentence".into(),
         });
     };
+    // RMC date `ddmmyy` (two-digit years are 2000–2099: NMEA 0183 logs postdate 2000).
+    out.start_unix_s = rmc.first().and_then(|r| r.4).map(|ddmmyy| {
+        let (d, m, y) = (ddmmyy / 10_000, ddmmyy / 100 % 100, ddmmyy % 100);
+        days_from_civil(2000 + i64::from(y), i64::from(m), i64::from(d)) as f64 * 86_400.0 + t0
+    });
     let mut day = 0.0;
     let mut last = t0;
     for (t, lat, lon, speed, _date) in rmc {
@@ -223,5 +257,25 @@ mod tests {
     fn rfc3339_seconds_counts_from_the_epoch() {
         assert_eq!(rfc3339_seconds("1970-01-02T00:00:01Z"), Some(86_401.0));
         assert_eq!(rfc3339_seconds("2000-03-01T00:00:00Z"), Some(951_868_800.0));
+    }
+
+    #[test]
+    fn side_files_are_told_apart_by_content_and_keep_their_absolute_start() {
+        let gpx = r#"<gpx><trk><trkseg><trkpt lat="1" lon="2"><time>1970-01-02T00:00:01Z</time></trkpt></trkseg></trk></gpx>"#;
+        let t = parse_side_file(gpx.as_bytes()).unwrap();
+        assert_eq!(
+            (t.source, t.start_unix_s),
+            (TelemetrySource::Gpx, Some(86_401.0))
+        );
+        // 12:00:00 on 13 Dec 2026 (RMC date 131226).
+        let nmea = "$GPRMC,120000.00,A,4807.038,N,01131.000,E,010.0,084.4,131226,,,A*53\n";
+        let t = parse_side_file(nmea.as_bytes()).unwrap();
+        let expected = days_from_civil(2026, 12, 13) as f64 * 86_400.0 + 43_200.0;
+        assert_eq!(
+            (t.source, t.start_unix_s),
+            (TelemetrySource::Nmea, Some(expected))
+        );
+        assert!(parse_side_file(b"lat,lon\n1,2\n").is_err());
+        assert!(parse_side_file(&[0xff, 0xfe, 0x00]).is_err());
     }
 }

@@ -64,6 +64,9 @@ pub enum TaskError {
     Plan(#[from] PlanError),
     #[error("ground truth: {0}")]
     GroundTruth(String),
+    /// The sampling policy cannot run on this clip (distance sampling without GPS).
+    #[error("{0}")]
+    Sampling(String),
     #[error("blob store: {0}")]
     Blob(#[from] BlobError),
     #[error("file system: {0}")]
@@ -93,6 +96,7 @@ impl TaskError {
             | TaskError::PipelineUnavailable(_)
             | TaskError::Plan(_)
             | TaskError::GroundTruth(_)
+            | TaskError::Sampling(_)
             | TaskError::BadPayload(_)
             | TaskError::Panic(_) => false,
         }

@@ -15,6 +15,7 @@ use crate::blobs::{BlobKey, Blobs};
 use crate::domain::spec::{
     ClipSource, ClipSpec, MatchRecord, MetricsRecord, PairBatch, PairMetric, PairRecord,
     PlannedPair, PoseRecord, SamplingSpec, TrajectoryPoint, CLIP_FILE, GROUND_TRUTH_FILE,
+    TELEMETRY_SIDE_FILE,
 };
 use crate::domain::{Clip, JobId, NewTask, PairResult, Task, TaskKind};
 use crate::geometry::{pose_auc, RelativePose};
@@ -65,13 +66,63 @@ pub fn clip_spec(clip: &Clip) -> Result<ClipSpec, TaskError> {
         .map_err(|e| TaskError::BadPayload(format!("clip {} spec: {e}", clip.id)))
 }
 
-/// The decoder's sampling for a clip spec (the dashboard decodes frames exactly as prepare does).
+/// The decoder's sampling for a clip spec. Distance sampling decodes every frame and keeps
+/// those its plan lists ([`decode_sampled`] does both, as prepare did).
 pub fn sampling_of(spec: &ClipSpec) -> Sampling {
     match spec.sampling {
-        crate::domain::spec::SamplingSpec::All => Sampling::All,
-        crate::domain::spec::SamplingSpec::EveryNth(n) => Sampling::EveryNth(n),
-        crate::domain::spec::SamplingSpec::Fps(f) => Sampling::Fps(f),
+        SamplingSpec::All | SamplingSpec::EveryM(_) => Sampling::All,
+        SamplingSpec::EveryNth(n) => Sampling::EveryNth(n),
+        SamplingSpec::Fps(f) => Sampling::Fps(f),
     }
+}
+
+/// Decodes a prepared job's sampled frames exactly as prepare did (the dashboard's frames):
+/// under distance sampling the frames its stored plan kept, else [`sampling_of`].
+pub fn decode_sampled(
+    blobs: &Blobs,
+    job: JobId,
+    clip_path: &Path,
+    spec: &ClipSpec,
+    scratch: &Path,
+    limits: &DecodeLimits,
+) -> Result<Vec<FrameFile>, crate::pipeline::decode::DecodeError> {
+    let frames = decode_clip(clip_path, sampling_of(spec), scratch, limits)?;
+    Ok(match spec.sampling {
+        SamplingSpec::EveryM(_) => keep_source_frames(frames, &kept_source_frames(blobs, job)),
+        _ => frames,
+    })
+}
+
+/// The source frames distance sampling kept for a job (empty for other policies).
+pub fn kept_source_frames(blobs: &Blobs, job: JobId) -> Vec<u32> {
+    blobs
+        .read_sync(&BlobKey::job_file(job, telemetry::TELEMETRY_FILE))
+        .ok()
+        .and_then(|bytes| serde_json::from_slice::<telemetry::ClipTelemetry>(&bytes).ok())
+        .and_then(|t| t.distance_sampling)
+        .map(|d| d.kept_source_frames)
+        .unwrap_or_default()
+}
+
+/// The decoded frames whose source index is in `kept` (increasing); the others are deleted.
+fn keep_source_frames(frames: Vec<FrameFile>, kept: &[u32]) -> Vec<FrameFile> {
+    let mut next = kept.iter().peekable();
+    frames
+        .into_iter()
+        .enumerate()
+        .filter_map(|(k, f)| {
+            if next.peek().is_some_and(|&&want| want as usize == k) {
+                next.next();
+                Some(FrameFile {
+                    source_index: Some(k),
+                    ..f
+                })
+            } else {
+                let _ = std::fs::remove_file(&f.path);
+                None
+            }
+        })
+        .collect()
 }
 
 fn ground_truth(blobs: &Blobs, clip: &Clip) -> Result<Vec<RelativePose>, TaskError> {
@@ -145,13 +196,50 @@ fn prepare_in(
     timings: &mut StageTimings,
 ) -> Result<(u32, Vec<PlannedPair>, crate::geometry::Intrinsics), TaskError> {
     let clip_path = blobs.path(&BlobKey::clip_file(clip.id, CLIP_FILE));
-    let frames = timings.time("decode", || {
+    let loaded = (spec.source == ClipSource::Video).then(|| {
+        timings.time("telemetry", || {
+            load_telemetry(blobs, clip, spec.telemetry_offset_s, &clip_path)
+        })
+    });
+    // Distance sampling is planned from the GPS before decoding, so a clip without GPS fails
+    // before the expensive part, with the reason.
+    let mut plan = match (spec.sampling, &loaded) {
+        (SamplingSpec::EveryM(every_m), Some(loaded)) => {
+            let source_times = telemetry::video_frame_times(&clip_path).unwrap_or_default();
+            let why = loaded.warnings.join("; ");
+            let why = if why.is_empty() { "no GPS fixes" } else { &why };
+            Some(
+                telemetry::plan_distance_sampling(
+                    loaded.telemetry.as_ref(),
+                    &source_times,
+                    every_m,
+                    why,
+                )
+                .map_err(|e| TaskError::Sampling(e.to_string()))?,
+            )
+        }
+        (SamplingSpec::EveryM(_), None) => {
+            return Err(TaskError::Sampling(
+                "sampling.every_m is for videos (frame archives have no GPS)".into(),
+            ))
+        }
+        _ => None,
+    };
+    let mut frames = timings.time("decode", || {
         decode_clip(&clip_path, sampling_of(spec), scratch, limits)
     })?;
+    if let Some(plan) = &mut plan {
+        // The sample table and the decoder can disagree by a frame at the end.
+        let decoded = frames.len();
+        plan.kept_source_frames.retain(|&k| (k as usize) < decoded);
+        frames = keep_source_frames(frames, &plan.kept_source_frames);
+        tracing::info!(%job, kept = frames.len(), of = decoded, skipped = ?plan.skipped,
+            "distance sampling");
+    }
     let frame_count = frames.len() as u32;
-    if spec.source == ClipSource::Video {
+    if let Some(loaded) = &loaded {
         let stored = timings.time("telemetry", || {
-            store_telemetry(blobs, job, spec, &clip_path, &frames)
+            store_telemetry(blobs, job, spec, &clip_path, loaded, &frames, plan)
         });
         stored?;
     }
@@ -219,15 +307,40 @@ fn prepare_in(
     Ok((frame_count, planned, intrinsics))
 }
 
-/// Reads the clip's camera telemetry (GPMF/CAMM), aligns it to the sampled frames and stores it
-/// as the job's `telemetry.json`. Missing or broken telemetry is logged and stored as a report
-/// (never a task failure); only the blob write can fail.
+/// The clip's camera telemetry (GPMF/CAMM) and its GPX/NMEA side file, if one was uploaded.
+/// Never fails: what is missing or broken becomes a warning.
+fn load_telemetry(
+    blobs: &Blobs,
+    clip: &Clip,
+    offset_s: Option<f64>,
+    clip_path: &Path,
+) -> telemetry::LoadedTelemetry {
+    let side_path = blobs.path(&BlobKey::clip_file(clip.id, TELEMETRY_SIDE_FILE));
+    let (side, unreadable) = match std::fs::read(&side_path) {
+        Ok(bytes) => (Some(bytes), None),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => (None, None),
+        Err(e) => (
+            None,
+            Some(format!("telemetry side file unreadable: {e}; ignored")),
+        ),
+    };
+    let mut loaded = telemetry::load_clip_telemetry(clip_path, side.as_deref(), offset_s);
+    loaded.warnings.extend(unreadable);
+    loaded
+}
+
+/// Aligns the clip's telemetry to the sampled frames and stores it as the job's
+/// `telemetry.json` (with the distance-sampling plan, when there is one). Missing or broken
+/// telemetry is logged and stored as a report (never a task failure); only the blob write can
+/// fail.
 fn store_telemetry(
     blobs: &Blobs,
     job: JobId,
     spec: &ClipSpec,
     clip_path: &Path,
+    loaded: &telemetry::LoadedTelemetry,
     frames: &[FrameFile],
+    plan: Option<telemetry::DistanceSampling>,
 ) -> Result<(), TaskError> {
     let source_times = telemetry::video_frame_times(clip_path).unwrap_or_default();
     let frame_times: Vec<f64> = frames
@@ -239,7 +352,15 @@ fn store_telemetry(
             (_, None) => f64::NAN,
         })
         .collect();
-    let record = telemetry::clip_telemetry(clip_path, &frame_times);
+    let source_frames: Vec<Option<u32>> = frames
+        .iter()
+        .map(|f| match spec.sampling {
+            SamplingSpec::Fps(_) => None,
+            _ => f.source_index.map(|i| i as u32),
+        })
+        .collect();
+    let mut record = telemetry::clip_telemetry(loaded, &frame_times, &source_frames);
+    record.distance_sampling = plan;
     if !record.warnings.is_empty() {
         tracing::info!(%job, warnings = ?record.warnings, "clip telemetry: reported and ignored");
     }
@@ -434,7 +555,11 @@ pub fn finalize(blobs: &Blobs, input: &FinalizeInput) -> Result<Completion, Task
     let trajectory = trajectory_points(&chain_trajectory(frame_count, &ok_pairs));
     let metrics = if spec.ground_truth {
         let gt = ground_truth(blobs, &input.clip)?;
-        Some(metrics(&spec, &gt, &records)?)
+        let kept = match (spec.sampling, input.results.first()) {
+            (SamplingSpec::EveryM(_), Some(row)) => kept_source_frames(blobs, row.job_id),
+            _ => Vec::new(),
+        };
+        Some(metrics(&spec, &gt, &records, &kept)?)
     } else {
         None
     };
@@ -460,17 +585,19 @@ pub fn finalize(blobs: &Blobs, input: &FinalizeInput) -> Result<Completion, Task
 }
 
 /// Per-pair errors against ground truth and their AUC; failed pairs count as infinite error.
+/// `kept`: the source frames distance sampling kept (see [`SamplingSpec::source_index`]).
 pub fn metrics(
     spec: &ClipSpec,
     gt_w_from_k: &[RelativePose],
     records: &[(PlannedPair, PairRecord)],
+    kept: &[u32],
 ) -> Result<MetricsRecord, TaskError> {
     let mut per_pair = Vec::with_capacity(records.len());
     let mut errors = Vec::with_capacity(records.len());
     for (p, record) in records {
         let source = |k: u32| {
             spec.sampling
-                .source_index(k as usize)
+                .source_index(k as usize, kept)
                 .and_then(|s| gt_w_from_k.get(s))
                 .ok_or_else(|| {
                     TaskError::GroundTruth(format!("no ground-truth pose for frame {k}"))
