@@ -668,6 +668,68 @@ async fn receiver(status: u16) -> (String, tokio::task::JoinHandle<Vec<Vec<u8>>>
     (url, task)
 }
 
+/// One worker thread with the [`TelemetryEcho`] compute.
+fn echo_workers(store: &Store, blobs: &Blobs) -> dashpose::worker::WorkerPool {
+    let factory: dashpose::worker::ComputeFactory =
+        Arc::new(|| Ok(Box::new(TelemetryEcho) as Box<dyn dashpose::worker::Compute>));
+    dashpose::worker::WorkerPool::spawn(
+        store.clone(),
+        blobs.clone(),
+        dashpose::worker::WorkerConfig {
+            threads: 1,
+            poll: Duration::from_millis(50),
+            shutdown_grace: Duration::from_secs(5),
+            name: "ingest-test".into(),
+            ..dashpose::worker::WorkerConfig::default()
+        },
+        factory,
+    )
+    .expect("workers")
+}
+
+/// `POST /clips` of a video with `metadata` and an optional `telemetry` part; the job id.
+async fn post_video(
+    client: &Client,
+    video: Vec<u8>,
+    metadata: Value,
+    telemetry: Option<Vec<u8>>,
+) -> String {
+    let mut parts = vec![
+        ("video", Some("clip.mp4"), video),
+        ("metadata", None, metadata.to_string().into_bytes()),
+    ];
+    if let Some(t) = telemetry {
+        parts.push(("telemetry", Some("track.gpx"), t));
+    }
+    let (content_type, body) = multipart(&parts);
+    let (status, _, created) = client
+        .send(
+            Request::builder()
+                .method("POST")
+                .uri("/clips")
+                .header("content-type", content_type),
+            Body::from(body),
+        )
+        .await;
+    assert_eq!(status, StatusCode::ACCEPTED, "{created}");
+    created["job_id"].as_str().expect("job").to_owned()
+}
+
+/// The job's view once it succeeded or failed (two minutes at most).
+async fn wait_for_job(client: &Client, job: &str) -> Value {
+    let started = std::time::Instant::now();
+    loop {
+        let (_, view) = client
+            .json("GET", &format!("/jobs/{job}"), Value::Null)
+            .await;
+        if view["status"] == "succeeded" || view["status"] == "failed" {
+            return view;
+        }
+        assert!(started.elapsed() < Duration::from_secs(120), "{view}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
 #[tokio::test]
 async fn gopro_clip_gets_per_frame_telemetry_telemetry_priors_a_geojson_track_and_a_signed_webhook()
 {
@@ -720,52 +782,16 @@ async fn gopro_clip_gets_per_frame_telemetry_telemetry_priors_a_geojson_track_an
         .await;
     assert_eq!(status, StatusCode::BAD_REQUEST);
 
-    let factory: dashpose::worker::ComputeFactory =
-        Arc::new(|| Ok(Box::new(TelemetryEcho) as Box<dyn dashpose::worker::Compute>));
-    let pool = dashpose::worker::WorkerPool::spawn(
-        store.clone(),
-        blobs.clone(),
-        dashpose::worker::WorkerConfig {
-            threads: 1,
-            poll: Duration::from_millis(50),
-            shutdown_grace: Duration::from_secs(5),
-            name: "ingest-test".into(),
-            ..dashpose::worker::WorkerConfig::default()
-        },
-        factory,
+    let pool = echo_workers(&store, &blobs);
+    let job = post_video(
+        &client,
+        clip,
+        json!({"intrinsics": {"hfov_deg": 118}, "sampling": {"every_nth": 10}}),
+        None,
     )
-    .expect("workers");
-    let (content_type, body) = multipart(&[
-        ("video", Some("max.mp4"), clip),
-        (
-            "metadata",
-            None,
-            br#"{"intrinsics": {"hfov_deg": 118}, "sampling": {"every_nth": 10}}"#.to_vec(),
-        ),
-    ]);
-    let (status, _, created) = client
-        .send(
-            Request::builder()
-                .method("POST")
-                .uri("/clips")
-                .header("content-type", content_type),
-            Body::from(body),
-        )
-        .await;
-    assert_eq!(status, StatusCode::ACCEPTED, "{created}");
-    let job = created["job_id"].as_str().expect("job").to_owned();
-    let started = std::time::Instant::now();
-    loop {
-        let (_, view) = client
-            .json("GET", &format!("/jobs/{job}"), Value::Null)
-            .await;
-        if view["status"] == "succeeded" {
-            break;
-        }
-        assert!(view["status"] != "failed", "{view}");
-        assert!(started.elapsed() < Duration::from_secs(120), "{view}");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+    .await;
+    let view = wait_for_job(&client, &job).await;
+    assert_eq!(view["status"], "succeeded", "{view}");
     pool.shutdown().await;
 
     // Every pair used the telemetry prior and carries its GPS distance.
@@ -789,6 +815,24 @@ async fn gopro_clip_gets_per_frame_telemetry_telemetry_priors_a_geojson_track_an
         .count();
     println!("pairs with the telemetry prior {with_prior}/31, with a GPS scale {scaled}/31");
     assert!(with_prior >= 30 && scaled >= 28, "{with_prior} {scaled}");
+    // `/poses` serves both per pair.
+    let (status, poses) = client
+        .json("GET", &format!("/jobs/{job}/poses"), Value::Null)
+        .await;
+    assert_eq!(status, StatusCode::OK);
+    let served = poses["pairs"].as_array().expect("pairs");
+    assert_eq!(served.len(), 31);
+    for (row, view) in results.iter().zip(served) {
+        assert_eq!(view["prior_source"], row.result["prior_source"], "{view}");
+        assert_eq!(view["scale_m"], row.result["scale_m"], "{view}");
+    }
+    assert_eq!(
+        served
+            .iter()
+            .filter(|p| p["prior_source"] == "telemetry")
+            .count(),
+        with_prior
+    );
 
     // The per-frame record: GPS on the frames inside the GPS record, gyro increments.
     let (status, record) = client
@@ -978,6 +1022,266 @@ async fn finished_jobs_queue_one_webhook_event_each_on_both_backends() {
             .await
             .expect("log")
             .is_empty());
+        store.close().await;
+    }
+}
+
+/// Distance sampling and side files through the service (SQLite; the store is not what is
+/// under test): a GPX side file with a 4 s stop replaces the MAX's own GPS and is aligned by
+/// the video's creation time; `every_m` keeps a frame a metre and lists the stop as skipped;
+/// `/poses` shows each pair's prior and metric scale; a clip without GPS fails its job with the
+/// reason; a broken side file is reported and ignored.
+#[tokio::test]
+async fn every_m_with_a_gpx_side_file_skips_the_stop_and_a_clip_without_gps_fails_clearly() {
+    let Some(data) = dashpose::dataset::shared_data_dir() else {
+        eprintln!("skipping: shared data not found (set DASHPOSE_DATA)");
+        return;
+    };
+    let gopro = data.join("gopro_gpmf_videos");
+    let max = std::fs::read(gopro.join("max-heromode.mp4")).expect("gopro clip");
+    let karma = std::fs::read(gopro.join("karma.mp4")).expect("karma clip");
+    if std::process::Command::new("ffmpeg")
+        .arg("-version")
+        .output()
+        .is_err()
+    {
+        eprintln!("skipping: ffmpeg is not installed");
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let url = format!("sqlite://{}", dir.path().join("every_m.db").display());
+    let (store, blobs, state) = setup(&url, dir.path(), clock()).await;
+    let client = fleet_client(&store, &state, "fleet-a").await;
+    let pool = echo_workers(&store, &blobs);
+    let created = dashpose::telemetry::video_creation_unix_s(&gopro.join("max-heromode.mp4"))
+        .expect("creation time");
+    // Clip time = file time − 1 s; stopped from clip time 3 s to 7 s.
+    let gpx = crate::telemetry::gpx_log(created - 1.0, 12.0, |t| {
+        if (4.0..8.0).contains(&t) {
+            0.0
+        } else {
+            2.0
+        }
+    });
+    let with_stop = post_video(
+        &client,
+        max.clone(),
+        json!({"intrinsics": {"hfov_deg": 118}, "sampling": {"every_m": 1.0}}),
+        Some(gpx.into_bytes()),
+    )
+    .await;
+    let no_gps = post_video(
+        &client,
+        karma,
+        json!({"intrinsics": {"hfov_deg": 118}, "sampling": {"every_m": 5.0}}),
+        None,
+    )
+    .await;
+    let broken_side = post_video(
+        &client,
+        max,
+        json!({"intrinsics": {"hfov_deg": 118}, "sampling": {"every_nth": 30}}),
+        Some(b"\x00\x01 neither gpx nor nmea".to_vec()),
+    )
+    .await;
+
+    let view = wait_for_job(&client, &with_stop).await;
+    assert_eq!(view["status"], "succeeded", "{view}");
+    let (_, record) = client
+        .json("GET", &format!("/jobs/{with_stop}/telemetry"), Value::Null)
+        .await;
+    assert_eq!(record["gps_source"], "gpx", "{}", record["warnings"]);
+    assert_eq!(record["imu_axes"], "XzY");
+    let plan = &record["distance_sampling"];
+    let kept: Vec<u64> = plan["kept_source_frames"]
+        .as_array()
+        .expect("kept")
+        .iter()
+        .map(|k| k.as_u64().expect("frame"))
+        .collect();
+    let skipped = plan["skipped"].as_array().expect("skipped");
+    println!(
+        "every_m 1 with a GPX stop: kept {} of {} source frames, skipped {skipped:?}",
+        kept.len(),
+        plan["source_frames"]
+    );
+    assert_eq!(skipped.len(), 1);
+    assert_eq!(skipped[0]["reason"], "stationary");
+    let (a, b) = (
+        skipped[0]["first_source_frame"].as_u64().expect("first"),
+        skipped[0]["last_source_frame"].as_u64().expect("last"),
+    );
+    assert!(
+        (84..=96).contains(&a) && (204..=216).contains(&b),
+        "{a}..{b}"
+    );
+    assert!(kept.iter().all(|&k| k < a || k > b), "{kept:?}");
+    let frames = record["frames"].as_array().expect("frames");
+    assert_eq!(frames.len(), kept.len());
+    for (f, &k) in frames.iter().zip(&kept) {
+        assert_eq!(f["source_frame"], json!(k));
+    }
+    let (_, poses) = client
+        .json("GET", &format!("/jobs/{with_stop}/poses"), Value::Null)
+        .await;
+    let pairs = poses["pairs"].as_array().expect("pairs");
+    assert_eq!(
+        pairs.len(),
+        kept.len() - 1,
+        "consecutive pairs of kept frames"
+    );
+    for p in pairs {
+        assert_eq!(p["prior_source"], "telemetry", "{p}");
+        // Kept every 1 m at 2 m/s and 30 fps (6.7 cm a frame): each step 1.0–1.1 m.
+        let scale = p["scale_m"].as_f64().expect("scale_m");
+        assert!((0.99..1.15).contains(&scale), "{p}");
+    }
+
+    let view = wait_for_job(&client, &no_gps).await;
+    assert_eq!(view["status"], "failed", "{view}");
+    let error = view["error"].as_str().expect("error");
+    println!("karma.mp4 under every_m: {error}");
+    assert!(
+        error.contains("sampling.every_m measures distance with GPS")
+            && error.contains("telemetry"),
+        "{error}"
+    );
+
+    let view = wait_for_job(&client, &broken_side).await;
+    assert_eq!(view["status"], "succeeded", "{view}");
+    let (_, record) = client
+        .json(
+            "GET",
+            &format!("/jobs/{broken_side}/telemetry"),
+            Value::Null,
+        )
+        .await;
+    assert_eq!(record["gps_source"], Value::Null);
+    assert_eq!(record["gps_samples"], 191, "the clip's own GPS stays");
+    let warnings = record["warnings"].to_string();
+    assert!(
+        warnings.contains("telemetry side file") && warnings.contains("ignored"),
+        "{warnings}"
+    );
+    pool.shutdown().await;
+    store.close().await;
+}
+
+/// The `telemetry` part and the resumable `telemetry` field: stored with the clip, refused
+/// with a frame archive (400) and over the limit (413), both naming `telemetry`; a resumable
+/// upload's side file waits beside its bytes and goes with them at commit.
+#[tokio::test]
+async fn telemetry_side_files_are_stored_with_the_clip_and_refused_when_oversize() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for url in urls(dir.path(), "ingest_side").await {
+        let (store, blobs, state) = setup(&url, dir.path(), clock()).await;
+        let client = fleet_client(&store, &state, "fleet-a").await;
+        let gpx = crate::telemetry::gpx_log(1.7e9, 3.0, |_| 5.0).into_bytes();
+        let send = |parts: Vec<crate::support::Part<'static>>| {
+            let (content_type, body) = multipart(&parts);
+            client.send(
+                Request::builder()
+                    .method("POST")
+                    .uri("/clips")
+                    .header("content-type", content_type),
+                Body::from(body),
+            )
+        };
+        let metadata = || ("metadata", None, METADATA.as_bytes().to_vec());
+        let (status, _, body) = send(vec![
+            ("frames", Some("f.zip"), clip_zip(3, 1)),
+            metadata(),
+            ("telemetry", Some("t.gpx"), gpx.clone()),
+        ])
+        .await;
+        assert_eq!(status, StatusCode::BAD_REQUEST, "{body}");
+        assert!(body["message"]
+            .as_str()
+            .expect("message")
+            .starts_with("telemetry"));
+        let oversize = vec![b'$'; dashpose::api::clips::MAX_TELEMETRY_BYTES + 1];
+        let (status, _, body) = send(vec![
+            (
+                "video",
+                Some("v.mp4"),
+                b"a video, as far as the API can tell".to_vec(),
+            ),
+            metadata(),
+            ("telemetry", Some("t.nmea"), oversize),
+        ])
+        .await;
+        assert_eq!(status, StatusCode::PAYLOAD_TOO_LARGE, "{body}");
+        assert!(body["message"]
+            .as_str()
+            .expect("message")
+            .starts_with("telemetry"));
+        let (status, _, created) = send(vec![
+            (
+                "video",
+                Some("v.mp4"),
+                b"a video, as far as the API can tell".to_vec(),
+            ),
+            metadata(),
+            ("telemetry", Some("t.gpx"), gpx.clone()),
+        ])
+        .await;
+        assert_eq!(status, StatusCode::ACCEPTED, "{created}");
+        let clip: ClipId = created["clip_id"]
+            .as_str()
+            .expect("id")
+            .parse()
+            .expect("uuid");
+        let side = BlobKey::clip_file(clip, dashpose::domain::spec::TELEMETRY_SIDE_FILE);
+        assert_eq!(std::fs::read(blobs.path(&side)).expect("side file"), gpx);
+
+        // Resumable: the side file rides on the create request.
+        let video = b"another video, resumable".to_vec();
+        let metadata: Value = serde_json::from_str(METADATA).expect("json");
+        let create = |telemetry: String, part: &str| {
+            client.json(
+                "POST",
+                "/uploads",
+                json!({"size": video.len(), "sha256": sha_hex(&video), "part": part,
+                       "metadata": metadata, "telemetry": telemetry}),
+            )
+        };
+        let text = String::from_utf8(gpx.clone()).expect("utf8");
+        let (status, body) = create(text.clone(), "frames").await;
+        assert_eq!(status, StatusCode::BAD_REQUEST, "{body}");
+        assert!(body["message"]
+            .as_str()
+            .expect("message")
+            .starts_with("telemetry"));
+        let too_long = "$".repeat(dashpose::api::clips::MAX_TELEMETRY_BYTES + 1);
+        let (status, body) = create(too_long, "video").await;
+        assert_eq!(status, StatusCode::PAYLOAD_TOO_LARGE, "{body}");
+        assert!(body["message"]
+            .as_str()
+            .expect("message")
+            .starts_with("telemetry"));
+        let (status, session) = create(text, "video").await;
+        assert_eq!(status, StatusCode::CREATED, "{session}");
+        let id = session["id"].as_str().expect("id").to_owned();
+        let upload: UploadId = id.parse().expect("uuid");
+        let chunks = ChunkStore::of(&blobs);
+        assert!(chunks.side_path(upload).exists(), "kept beside the bytes");
+        assert_eq!(
+            client.put(&id, 0, &video, false, None).await.0,
+            StatusCode::OK
+        );
+        let (status, created) = client.commit(&id).await;
+        assert_eq!(status, StatusCode::ACCEPTED, "{created}");
+        let clip: ClipId = created["clip_id"]
+            .as_str()
+            .expect("id")
+            .parse()
+            .expect("uuid");
+        let side = BlobKey::clip_file(clip, dashpose::domain::spec::TELEMETRY_SIDE_FILE);
+        assert_eq!(std::fs::read(blobs.path(&side)).expect("side file"), gpx);
+        assert!(
+            !chunks.side_path(upload).exists(),
+            "removed with the session's bytes"
+        );
         store.close().await;
     }
 }

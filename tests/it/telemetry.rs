@@ -1,7 +1,9 @@
-//! Camera telemetry: GPMF of the shared GoPro files (sample counts, a plausible track), broken
-//! and absent telemetry reported and ignored, GPX and NMEA side files, alignment to frames with
-//! distance sampling and stationary flags, and the telemetry motion prior against the learned
-//! regressor's on synthetic drives with a simulated gyro (bias and noise, seeded).
+//! Camera telemetry: GPMF of the shared GoPro files (sample counts, a plausible track), its
+//! axis order checked against physics (gravity, the camera's own GRAV vector, image motion),
+//! broken and absent telemetry reported and ignored, GPX and NMEA side files and their time
+//! alignment, alignment to frames with distance sampling and stationary flags, and the telemetry
+//! motion prior against the learned regressor's on synthetic drives with a simulated gyro (bias
+//! and noise, seeded).
 //!
 //! Tests on `../shared/data` skip with a printed message when it is absent.
 
@@ -14,11 +16,12 @@ use rand_distr_free::gaussian;
 
 use dashpose::geometry::{pose_auc, RelativePose};
 use dashpose::pipeline::{Pipeline, PipelineConfig};
-use dashpose::telemetry::prior::{combine, pair_prior};
+use dashpose::telemetry::prior::{combine, gyro_rotation, pair_prior};
 use dashpose::telemetry::sidecar::{parse_gpx, parse_nmea};
 use dashpose::telemetry::{
-    align_to_frames, haversine_m, read_clip_telemetry, sample_by_distance, stationary_stretches,
-    GpsSample, ImuSample, ImuToCamera, Telemetry, TelemetrySource,
+    align_to_frames, haversine_m, load_clip_telemetry, plan_distance_sampling, read_clip_telemetry,
+    sample_by_distance, stationary_stretches, video_creation_unix_s, video_frame_times, GpsSample,
+    ImuSample, ImuToCamera, SamplingError, Telemetry, TelemetrySource,
 };
 
 use crate::cli::{dashpose, shared_data};
@@ -283,6 +286,313 @@ fn stationary_stretches_are_flagged_and_skipped_by_distance_sampling() {
     );
     // 60 m of driving at one frame per 5 m: about 12 frames.
     assert!((10..=14).contains(&kept.len()), "{kept:?}");
+}
+
+// ---------------------------------------------------------------------------------------------
+// GPMF axis order (ORIN) against physics.
+
+fn angle_deg(a: Vector3<f64>, b: Vector3<f64>) -> f64 {
+    a.angle(&b).to_degrees()
+}
+
+/// Mean direction of gravity (minus the mean specific force) in camera axes under `axes`.
+fn gravity_in_camera(t: &Telemetry, axes: &ImuToCamera) -> Vector3<f64> {
+    let sum: Vector3<f64> = t.accel.iter().map(|s| axes.0 * Vector3::from(s.xyz)).sum();
+    -sum.normalize()
+}
+
+/// Shift `s` (pixels) minimising the mean absolute difference between `b[x + s]` and `a[x]`:
+/// how far the content moved from profile `a` to profile `b`.
+fn profile_shift(a: &[f64], b: &[f64], max: i64) -> i64 {
+    let n = a.len() as i64;
+    (-max..=max)
+        .map(|s| {
+            let (lo, hi) = ((-s).max(0), (n - s).min(n));
+            let d: f64 = (lo..hi)
+                .map(|x| (b[(x + s) as usize] - a[x as usize]).abs())
+                .sum::<f64>()
+                / (hi - lo) as f64;
+            (d, s)
+        })
+        .min_by(|x, y| x.0.total_cmp(&y.0))
+        .map_or(0, |(_, s)| s)
+}
+
+fn column_and_row_means(image: &image::GrayImage) -> (Vec<f64>, Vec<f64>) {
+    let (w, h) = image.dimensions();
+    let mut cols = vec![0.0; w as usize];
+    let mut rows = vec![0.0; h as usize];
+    for (x, y, p) in image.enumerate_pixels() {
+        cols[x as usize] += f64::from(p[0]) / f64::from(h);
+        rows[y as usize] += f64::from(p[0]) / f64::from(w);
+    }
+    (cols, rows)
+}
+
+/// The MAX writes `ORIN = XzY`. Mapped by it, three physical facts of the clip hold; unmapped
+/// (the sensor channels taken as camera axes: the same y, x and z negated) the last two fail:
+/// 1. gravity (−ACCL) points down the image (+y): the camera is hand-held upright, pitched
+///    toward the sidewalk; tolerance 15° for that pitch;
+/// 2. it agrees with the camera's own fused gravity vector (GRAV, 30 Hz) within 3° (two
+///    estimates of one direction from the same accelerometer, one filtered);
+/// 3. over frames 298→314 (the walker turns right at the end) the gyro's yaw and pitch have the
+///    signs of the image motion — content pans left for a right turn (+y rotation), moves up for
+///    a downward pitch (−x rotation) — and the focal lengths they imply (image shift / tan angle)
+///    are those of a ~90–120° lens on 848 px (250–700 px).
+#[test]
+fn gopro_max_orin_axis_order_agrees_with_gravity_the_cameras_grav_and_image_motion() {
+    let Some(path) = gopro("max-heromode.mp4") else {
+        return;
+    };
+    let t = read_clip_telemetry(&path).telemetry.expect("telemetry");
+    assert_eq!(t.imu_axes.as_deref(), Some("XzY"), "the MAX's ORIN");
+    let (axes, applied) = ImuToCamera::for_telemetry(&t);
+    assert_eq!(applied.as_deref(), Some("XzY"));
+    let down = gravity_in_camera(&t, &axes);
+    let unmapped = gravity_in_camera(&t, &ImuToCamera::default());
+    let grav: Vector3<f64> = t.gravity.iter().map(|s| Vector3::from(s.xyz)).sum();
+    let grav = grav.normalize();
+    println!(
+        "ORIN {:?}: gravity in camera axes {:.3?} ({:.1}° from +y), GRAV ({} samples) {:.3?}, \
+         ACCL vs GRAV {:.2}° (unmapped {:.2}°)",
+        t.imu_axes,
+        down.as_slice(),
+        angle_deg(down, Vector3::y()),
+        t.gravity.len(),
+        grav.as_slice(),
+        angle_deg(down, grav),
+        angle_deg(unmapped, grav)
+    );
+    assert!(angle_deg(down, Vector3::y()) < 15.0);
+    assert!(angle_deg(down, grav) < 3.0);
+    assert!(t.gravity.len() > 250, "GRAV at ~30 Hz over 10.5 s");
+    assert!(
+        angle_deg(unmapped, grav) > 10.0,
+        "unmapped, the forward tilt flips"
+    );
+
+    // Image motion over the final turn against the gyro, frames at their sample-table times.
+    let dir = tempfile::tempdir().expect("tempdir");
+    let decoded = dashpose::pipeline::decode::decode_video(
+        &path,
+        dashpose::pipeline::decode::Sampling::All,
+        dir.path(),
+        &dashpose::pipeline::decode::DecodeLimits::default(),
+    )
+    .expect("decode");
+    let (first, last) = (298u32, 314u32);
+    let (mut dx, mut dy) = (0i64, 0i64);
+    let mut prev: Option<(Vec<f64>, Vec<f64>)> = None;
+    for k in first..=last {
+        let image = image::open(&decoded[k as usize].path)
+            .expect("frame")
+            .to_luma8();
+        let profiles = column_and_row_means(&image);
+        if let Some((cols, rows)) = &prev {
+            dx += profile_shift(cols, &profiles.0, 40);
+            dy += profile_shift(rows, &profiles.1, 30);
+        }
+        prev = Some(profiles);
+    }
+    let times = video_frame_times(&path).expect("frame times");
+    let yaw_pitch = |axes: &ImuToCamera| {
+        let frames = align_to_frames(&t, &times, axes);
+        let r_j_i = gyro_rotation(&frames, first, last).expect("gyro covers the turn");
+        // The camera's own rotation (orientation of j in i) is the inverse point map.
+        let w = r_j_i.inverse().scaled_axis();
+        (w.y.to_degrees(), w.x.to_degrees())
+    };
+    let (yaw, pitch) = yaw_pitch(&axes);
+    let (_, unmapped_pitch) = yaw_pitch(&ImuToCamera::default());
+    let f_yaw = dx.abs() as f64 / yaw.to_radians().tan().abs();
+    let f_pitch = dy.abs() as f64 / pitch.to_radians().tan().abs();
+    println!(
+        "frames {first}→{last}: image shift ({dx}, {dy}) px; gyro yaw {yaw:.1}°, pitch {pitch:.1}° \
+         (unmapped pitch {unmapped_pitch:.1}°); focal from yaw {f_yaw:.0} px, from pitch {f_pitch:.0} px"
+    );
+    assert!(yaw > 10.0 && dx < -50, "a right turn pans the content left");
+    assert!(
+        pitch < -3.0 && dy < -20,
+        "pitching down moves the content up"
+    );
+    assert!(
+        unmapped_pitch > 0.0,
+        "unmapped, the pitch has the wrong sign"
+    );
+    assert!((250.0..700.0).contains(&f_yaw) && (250.0..700.0).contains(&f_pitch));
+}
+
+/// The HERO5 (karma.mp4) writes no ORIN: the default order (Z, X, Y, which its ACCL stream name
+/// "up/down, right/left, forward/back" states) puts gravity down the image on the drone's
+/// gimbal-levelled camera (tolerance 10°: the gimbal holds it level, a drone banks a little).
+#[test]
+fn karma_without_orin_uses_the_default_axis_order_and_gravity_points_down_the_image() {
+    let Some(path) = gopro("karma.mp4") else {
+        return;
+    };
+    let t = read_clip_telemetry(&path).telemetry.expect("telemetry");
+    assert_eq!(t.imu_axes, None);
+    let (axes, applied) = ImuToCamera::for_telemetry(&t);
+    assert_eq!(applied.as_deref(), Some("ZXY"));
+    let down = gravity_in_camera(&t, &axes);
+    println!(
+        "karma.mp4: default order {applied:?}, gravity {:.3?}, {:.1}° from +y",
+        down.as_slice(),
+        angle_deg(down, Vector3::y())
+    );
+    assert!(angle_deg(down, Vector3::y()) < 10.0);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Distance sampling and side-file alignment.
+
+/// A GPX log at 10 Hz starting at Unix time `start`: `speed(t)` m/s due north.
+pub fn gpx_log(start: f64, seconds: f64, speed: impl Fn(f64) -> f64) -> String {
+    let mut out = String::from(r#"<?xml version="1.0"?><gpx><trk><trkseg>"#);
+    let mut north = 0.0;
+    let mut k = 0;
+    while (k as f64) * 0.1 <= seconds {
+        let t = k as f64 * 0.1;
+        let unix = start + t;
+        let (days, secs) = ((unix / 86_400.0).floor(), unix.rem_euclid(86_400.0));
+        let (y, m, d) = civil_from_days(days as i64);
+        out.push_str(&format!(
+            r#"<trkpt lat="{:.8}" lon="-117.3273"><ele>10</ele><time>{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:06.3}Z</time></trkpt>"#,
+            33.1268 + north / 111_195.0,
+            (secs / 3600.0).floor(),
+            (secs % 3600.0 / 60.0).floor(),
+            secs % 60.0
+        ));
+        north += speed(t) * 0.1;
+        k += 1;
+    }
+    out.push_str("</trkseg></trk></gpx>");
+    out
+}
+
+/// Date of a day count since 1970-01-01 (Howard Hinnant's algorithm).
+fn civil_from_days(z: i64) -> (i64, i64, i64) {
+    let z = z + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    (
+        if m <= 2 {
+            yoe + era * 400 + 1
+        } else {
+            yoe + era * 400
+        },
+        m,
+        d,
+    )
+}
+
+/// `every_m` on the MAX's own GPS (walking ~1.3 m/s, no stop), and on a side file with a 4 s
+/// stop aligned by the video's creation time: stationary frames are skipped and listed, never
+/// kept; a clip without GPS is a clear error.
+#[test]
+fn distance_sampling_keeps_a_frame_per_step_and_lists_stationary_stretches() {
+    let Some(path) = gopro("max-heromode.mp4") else {
+        return;
+    };
+    let times = video_frame_times(&path).expect("frame times");
+    let own = load_clip_telemetry(&path, None, None);
+    for every_m in [1.0, 5.0] {
+        let plan = plan_distance_sampling(own.telemetry.as_ref(), &times, every_m, "")
+            .expect("the MAX has GPS");
+        println!(
+            "max-heromode.mp4 every_m {every_m}: kept {} of {} frames ({:?}), {} without GPS, skipped {:?}",
+            plan.kept_source_frames.len(),
+            plan.source_frames,
+            plan.kept_source_frames,
+            plan.kept_without_gps,
+            plan.skipped
+        );
+        // 13.6 m walked (measured above): about 13.6 / every_m steps plus the first frame.
+        let expected = 13.6 / every_m + 1.0;
+        let kept = plan.kept_source_frames.len() as f64;
+        assert!(
+            (kept - expected).abs() <= expected * 0.3 + 1.0,
+            "{kept} vs {expected}"
+        );
+        assert!(plan.skipped.is_empty(), "walking all along");
+    }
+
+    // The side file starts 1 s before the video's creation time (clip time −1 s); stopped from
+    // clip time 3 s to 7 s.
+    let created = video_creation_unix_s(&path).expect("mvhd creation time");
+    let gpx = gpx_log(created - 1.0, 12.0, |t| {
+        if (4.0..8.0).contains(&t) {
+            0.0
+        } else {
+            2.0
+        }
+    });
+    let loaded = load_clip_telemetry(&path, Some(gpx.as_bytes()), None);
+    assert_eq!(loaded.gps_source, Some(TelemetrySource::Gpx));
+    let t = loaded.telemetry.as_ref().expect("telemetry");
+    assert!(
+        (t.gps[0].t + 1.0).abs() < 1e-6,
+        "aligned by creation time: first fix at clip time −1 s ({})",
+        t.gps[0].t
+    );
+    assert!(!t.accel.is_empty(), "the clip's IMU stays");
+    let plan = plan_distance_sampling(Some(t), &times, 1.0, "").expect("side-file GPS");
+    println!(
+        "side file with a stop, every_m 1: kept {} ({:?}), skipped {:?}",
+        plan.kept_source_frames.len(),
+        plan.kept_source_frames,
+        plan.skipped
+    );
+    assert_eq!(plan.skipped.len(), 1, "{:?}", plan.skipped);
+    let stop = &plan.skipped[0];
+    assert_eq!(stop.reason, "stationary");
+    // Clip times 3–7 s at 29.97 fps: frames ~90–210 (±6 frames for the interpolated speed).
+    assert!((84..=96).contains(&stop.first_source_frame), "{stop:?}");
+    assert!((204..=216).contains(&stop.last_source_frame), "{stop:?}");
+    assert!(plan
+        .kept_source_frames
+        .iter()
+        .all(|&k| k < stop.first_source_frame || k > stop.last_source_frame));
+    // 2 m/s for 3 s + 3.5 s: ~13 m at one frame a metre, plus the first.
+    assert!((11..=16).contains(&plan.kept_source_frames.len()));
+
+    // Explicit offsets win; a log far from the creation time falls back to its first fix = 0.
+    let shifted = load_clip_telemetry(&path, Some(gpx.as_bytes()), Some(2.5));
+    assert!((shifted.telemetry.expect("t").gps[0].t - 2.5).abs() < 1e-6);
+    let far = gpx_log(created + 8.0 * 3600.0, 12.0, |_| 2.0);
+    let far = load_clip_telemetry(&path, Some(far.as_bytes()), None);
+    assert!(far.telemetry.expect("t").gps[0].t.abs() < 1e-9);
+    assert!(
+        far.warnings
+            .iter()
+            .any(|w| w.contains("telemetry_offset_s")),
+        "{:?}",
+        far.warnings
+    );
+    // A broken side file is a warning; the clip's own GPS stays.
+    let broken = load_clip_telemetry(&path, Some(b"not a track"), None);
+    assert_eq!(broken.gps_source, None);
+    assert_eq!(broken.telemetry.expect("own").gps.len(), 191);
+    assert!(broken.warnings.iter().any(|w| w.contains("side file")));
+
+    // No GPS at all: an error that says what to do.
+    if let Some(karma) = gopro("karma.mp4") {
+        let k = load_clip_telemetry(&karma, None, None);
+        let err = plan_distance_sampling(
+            k.telemetry.as_ref(),
+            &video_frame_times(&karma).expect("times"),
+            5.0,
+            "no GPS stream",
+        )
+        .unwrap_err();
+        assert!(matches!(err, SamplingError::NoGps { .. }));
+        assert!(err.to_string().contains("telemetry"), "{err}");
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
