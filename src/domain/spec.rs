@@ -344,6 +344,16 @@ mod tests {
     }
 
     #[test]
+    fn source_index_maps_sampled_frames_to_video_frames_under_every_policy() {
+        let kept = [0, 26, 50];
+        assert_eq!(SamplingSpec::All.source_index(4, &kept), Some(4));
+        assert_eq!(SamplingSpec::EveryNth(3).source_index(4, &kept), Some(12));
+        assert_eq!(SamplingSpec::Fps(5.0).source_index(1, &kept), None);
+        assert_eq!(SamplingSpec::EveryM(5.0).source_index(1, &kept), Some(26));
+        assert_eq!(SamplingSpec::EveryM(5.0).source_index(3, &kept), None);
+    }
+
+    #[test]
     fn pose_record_round_trips() {
         let pose = RelativePose::new(
             nalgebra::Rotation3::from_euler_angles(0.1, -0.2, 0.05),

@@ -1061,6 +1061,21 @@ mod tests {
     }
 
     #[test]
+    fn orin_names_the_body_axis_of_each_channel_and_bad_strings_are_refused() {
+        // MAX `XzY`: channel 0 = X = −x, channel 1 = −Z = +y, channel 2 = Y = −z.
+        let m = ImuToCamera::from_gpmf_orin("XzY").unwrap().0;
+        let expected = nalgebra::Matrix3::from_diagonal(&Vector3::new(-1.0, 1.0, -1.0));
+        assert_eq!(m, expected);
+        // HERO5 default `ZXY`: channel 0 = Z (up = −y).
+        let m = ImuToCamera::from_gpmf_orin(GOPRO_DEFAULT_ORIN).unwrap().0;
+        assert_eq!(m * Vector3::x(), -Vector3::y());
+        assert!((m.determinant() - 1.0).abs() < 1e-12, "a rotation");
+        for bad in ["XXY", "XY", "XYZW", "ABC", ""] {
+            assert!(ImuToCamera::from_gpmf_orin(bad).is_none(), "{bad}");
+        }
+    }
+
+    #[test]
     fn gyro_integration_recovers_a_constant_yaw_rate() {
         // 0.5 rad/s about the camera's y axis (yaw) for 1 s at 200 Hz.
         let gyro: Vec<ImuSample> = (0..=200)
