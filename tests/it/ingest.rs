@@ -110,6 +110,24 @@ impl Client {
         (status, headers, value)
     }
 
+    /// `GET uri`, the raw body (pictures).
+    async fn get_bytes(&self, uri: &str) -> (StatusCode, Vec<u8>) {
+        let request = Request::builder()
+            .uri(uri)
+            .header("authorization", bearer(&self.token))
+            .body(Body::empty())
+            .expect("request");
+        let response = api::router(self.state.clone())
+            .oneshot(request)
+            .await
+            .expect("router");
+        let status = response.status();
+        let bytes = axum::body::to_bytes(response.into_body(), usize::MAX)
+            .await
+            .expect("body");
+        (status, bytes.to_vec())
+    }
+
     async fn json(&self, method: &str, uri: &str, body: Value) -> (StatusCode, Value) {
         let (status, _, value) = self
             .send(
@@ -1136,6 +1154,31 @@ async fn every_m_with_a_gpx_side_file_skips_the_stop_and_a_clip_without_gps_fail
         let scale = p["scale_m"].as_f64().expect("scale_m");
         assert!((0.99..1.15).contains(&scale), "{p}");
     }
+
+    // The match picture of pair 1 (sampled frames 1 and 2) shows the video frames kept for
+    // them, not video frames 1 and 2: its left half is video frame kept[1], pixel for pixel.
+    let (status, png) = client
+        .get_bytes(&format!("/jobs/{with_stop}/pairs/1/matches.png"))
+        .await;
+    assert_eq!(status, StatusCode::OK);
+    let picture = image::load_from_memory(&png).expect("png").to_rgb8();
+    let decoded_dir = tempfile::tempdir().expect("tempdir");
+    let decoded = dashpose::pipeline::decode::decode_video(
+        &gopro.join("max-heromode.mp4"),
+        dashpose::pipeline::decode::Sampling::All,
+        decoded_dir.path(),
+        &dashpose::pipeline::decode::DecodeLimits::default(),
+    )
+    .expect("decode");
+    let left_is = |frame: u64| {
+        let f = image::open(&decoded[frame as usize].path)
+            .expect("frame")
+            .to_luma8();
+        f.enumerate_pixels()
+            .all(|(x, y, p)| picture.get_pixel(x, y).0[0] == p.0[0])
+    };
+    assert!(left_is(kept[1]), "video frame {} on the left", kept[1]);
+    assert!(!left_is(1), "not video frame 1");
 
     let view = wait_for_job(&client, &no_gps).await;
     assert_eq!(view["status"], "failed", "{view}");
