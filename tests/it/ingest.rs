@@ -7,6 +7,8 @@
 use std::sync::Arc;
 use std::time::Duration;
 
+use nalgebra::Rotation3;
+
 use axum::body::{Body, Bytes};
 use axum::http::{Request, StatusCode};
 use rand::{Rng, SeedableRng};
@@ -705,20 +707,19 @@ fn echo_workers(store: &Store, blobs: &Blobs) -> dashpose::worker::WorkerPool {
     .expect("workers")
 }
 
-/// `POST /clips` of a video with `metadata` and an optional `telemetry` part; the job id.
+/// `POST /clips` of a video with `metadata` and `extra` parts (`telemetry`, `ground_truth`); the
+/// job id.
 async fn post_video(
     client: &Client,
     video: Vec<u8>,
     metadata: Value,
-    telemetry: Option<Vec<u8>>,
+    extra: Vec<crate::support::Part<'static>>,
 ) -> String {
     let mut parts = vec![
         ("video", Some("clip.mp4"), video),
         ("metadata", None, metadata.to_string().into_bytes()),
     ];
-    if let Some(t) = telemetry {
-        parts.push(("telemetry", Some("track.gpx"), t));
-    }
+    parts.extend(extra);
     let (content_type, body) = multipart(&parts);
     let (status, _, created) = client
         .send(
@@ -805,7 +806,7 @@ async fn gopro_clip_gets_per_frame_telemetry_telemetry_priors_a_geojson_track_an
         &client,
         clip,
         json!({"intrinsics": {"hfov_deg": 118}, "sampling": {"every_nth": 10}}),
-        None,
+        Vec::new(),
     )
     .await;
     let view = wait_for_job(&client, &job).await;
@@ -1081,25 +1082,54 @@ async fn every_m_with_a_gpx_side_file_skips_the_stop_and_a_clip_without_gps_fail
             2.0
         }
     });
+    // Ground truth per video frame k: yawed by YAW_PER_FRAME·k, so a pair's true rotation
+    // depends on which video frames its sampled frames are.
+    const YAW_PER_FRAME: f64 = 0.002;
+    let gt_rotation = |k: u64| Rotation3::from_euler_angles(0.0, YAW_PER_FRAME * k as f64, 0.0);
+    let poses_txt: String = (0..315u64)
+        .map(|k| {
+            let r = gt_rotation(k);
+            format!(
+                "{} {} {} 0 {} {} {} 0 {} {} {} {}\n",
+                r[(0, 0)],
+                r[(0, 1)],
+                r[(0, 2)],
+                r[(1, 0)],
+                r[(1, 1)],
+                r[(1, 2)],
+                r[(2, 0)],
+                r[(2, 1)],
+                r[(2, 2)],
+                0.05 * k as f64
+            )
+        })
+        .collect();
     let with_stop = post_video(
         &client,
         max.clone(),
         json!({"intrinsics": {"hfov_deg": 118}, "sampling": {"every_m": 1.0}}),
-        Some(gpx.into_bytes()),
+        vec![
+            ("telemetry", Some("track.gpx"), gpx.into_bytes()),
+            ("ground_truth", Some("poses.txt"), poses_txt.into_bytes()),
+        ],
     )
     .await;
     let no_gps = post_video(
         &client,
         karma,
         json!({"intrinsics": {"hfov_deg": 118}, "sampling": {"every_m": 5.0}}),
-        None,
+        Vec::new(),
     )
     .await;
     let broken_side = post_video(
         &client,
         max,
         json!({"intrinsics": {"hfov_deg": 118}, "sampling": {"every_nth": 30}}),
-        Some(b"\x00\x01 neither gpx nor nmea".to_vec()),
+        vec![(
+            "telemetry",
+            Some("track.txt"),
+            b"\x00\x01 neither gpx nor nmea".to_vec(),
+        )],
     )
     .await;
 
@@ -1153,6 +1183,30 @@ async fn every_m_with_a_gpx_side_file_skips_the_stop_and_a_clip_without_gps_fail
         // Kept every 1 m at 2 m/s and 30 fps (6.7 cm a frame): each step 1.0–1.1 m.
         let scale = p["scale_m"].as_f64().expect("scale_m");
         assert!((0.99..1.15).contains(&scale), "{p}");
+    }
+
+    // Metrics compare each pair with the ground truth of its kept video frames.
+    let (status, metrics) = client
+        .json("GET", &format!("/jobs/{with_stop}/metrics"), Value::Null)
+        .await;
+    assert_eq!(status, StatusCode::OK, "{metrics}");
+    let per_pair = metrics["per_pair"].as_array().expect("per_pair");
+    assert_eq!(per_pair.len(), pairs.len());
+    for (m, p) in per_pair.iter().zip(pairs) {
+        let q = p["pose"]["rotation_wxyz"].as_array().expect("rotation");
+        let q: Vec<f64> = q.iter().map(|v| v.as_f64().expect("number")).collect();
+        let estimated = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            q[0], q[1], q[2], q[3],
+        ));
+        let [i, j] = [0, 1].map(|e| kept[p["frames"][e].as_u64().expect("frame") as usize]);
+        // T_j_i of camera-to-world poses: R_j_i = R_w_j^T R_w_i.
+        let truth = gt_rotation(j).inverse() * gt_rotation(i);
+        let expected = (estimated.to_rotation_matrix().inverse() * truth)
+            .angle()
+            .to_degrees();
+        let got = m["rotation_deg"].as_f64().expect("rotation_deg");
+        // acos of a trace near 1 resolves ~1e-6°; a wrong frame map is off by ≥ 0.1°.
+        assert!((got - expected).abs() < 1e-3, "{m} vs {expected}");
     }
 
     // The match picture of pair 1 (sampled frames 1 and 2) shows the video frames kept for
