@@ -852,7 +852,10 @@ fn side_offset(
                 (
                     0.0,
                     Some(format!(
-                        "telemetry side file: its times are {offset:.0} s from the video's creation                          time (cameras often write local time there), so it is aligned by its                          first fix at clip time 0; set metadata.telemetry_offset_s to override"
+                        "telemetry side file: its times are {offset:.0} s from the video's \
+                         creation time (cameras often write local time there), so it is \
+                         aligned by its first fix at clip time 0; set \
+                         metadata.telemetry_offset_s to override"
                     )),
                 )
             }
@@ -860,7 +863,8 @@ fn side_offset(
         _ => (
             0.0,
             Some(
-                "telemetry side file: no absolute times to align by, so its first fix is taken                  as clip time 0; set metadata.telemetry_offset_s to override"
+                "telemetry side file: no absolute times to align by, so its first fix is taken \
+                 as clip time 0; set metadata.telemetry_offset_s to override"
                     .into(),
             ),
         ),

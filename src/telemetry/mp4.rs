@@ -1,5 +1,6 @@
 //! Just enough ISO-BMFF (MP4/MOV) to find timed metadata tracks and read their samples: box
-//! headers, `moov/mvhd` (creation time), `moov/trak/mdia/{mdhd,hdlr,minf/stbl/{stsd,stts,stsc,stsz,stco,co64}}`. The `moov`
+//! headers, `moov/mvhd` (creation time),
+//! `moov/trak/mdia/{mdhd,hdlr,minf/stbl/{stsd,stts,stsc,stsz,stco,co64}}`. The `moov`
 //! box is read whole (bounded by [`MAX_MOOV_BYTES`]); samples are read one by one with seeks, so
 //! a multi-gigabyte clip is never held in memory.
 

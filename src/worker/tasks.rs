@@ -1,10 +1,10 @@
 //! The bodies of the three task kinds, synchronous, run on a compute thread: `prepare` (read the
 //! clip's telemetry and side file, plan distance sampling from its GPS, decode the clip, store the
-//! aligned telemetry, features per frame as blobs, plan the pair batches), `pairs` (estimate a batch of pairs
-//! from stored features) and `finalize` (chain the trajectory, metrics against ground truth, job
-//! timings). Each returns the [`Completion`] the worker commits atomically with the task; nothing
-//! here talks to the database, so a task killed at any instant leaves only files that its next
-//! attempt overwrites.
+//! aligned telemetry, features per frame as blobs, plan the pair batches), `pairs` (estimate a
+//! batch of pairs from stored features) and `finalize` (chain the trajectory, metrics against
+//! ground truth, job timings). Each returns the [`Completion`] the worker commits atomically with
+//! the task; nothing here talks to the database, so a task killed at any instant leaves only
+//! files that its next attempt overwrites.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
