@@ -7,6 +7,8 @@
 use std::sync::Arc;
 use std::time::Duration;
 
+use nalgebra::Rotation3;
+
 use axum::body::{Body, Bytes};
 use axum::http::{Request, StatusCode};
 use rand::{Rng, SeedableRng};
@@ -108,6 +110,24 @@ impl Client {
             .expect("body");
         let value = serde_json::from_slice(&bytes).unwrap_or(Value::Null);
         (status, headers, value)
+    }
+
+    /// `GET uri`, the raw body (pictures).
+    async fn get_bytes(&self, uri: &str) -> (StatusCode, Vec<u8>) {
+        let request = Request::builder()
+            .uri(uri)
+            .header("authorization", bearer(&self.token))
+            .body(Body::empty())
+            .expect("request");
+        let response = api::router(self.state.clone())
+            .oneshot(request)
+            .await
+            .expect("router");
+        let status = response.status();
+        let bytes = axum::body::to_bytes(response.into_body(), usize::MAX)
+            .await
+            .expect("body");
+        (status, bytes.to_vec())
     }
 
     async fn json(&self, method: &str, uri: &str, body: Value) -> (StatusCode, Value) {
@@ -668,6 +688,67 @@ async fn receiver(status: u16) -> (String, tokio::task::JoinHandle<Vec<Vec<u8>>>
     (url, task)
 }
 
+/// One worker thread with the [`TelemetryEcho`] compute.
+fn echo_workers(store: &Store, blobs: &Blobs) -> dashpose::worker::WorkerPool {
+    let factory: dashpose::worker::ComputeFactory =
+        Arc::new(|| Ok(Box::new(TelemetryEcho) as Box<dyn dashpose::worker::Compute>));
+    dashpose::worker::WorkerPool::spawn(
+        store.clone(),
+        blobs.clone(),
+        dashpose::worker::WorkerConfig {
+            threads: 1,
+            poll: Duration::from_millis(50),
+            shutdown_grace: Duration::from_secs(5),
+            name: "ingest-test".into(),
+            ..dashpose::worker::WorkerConfig::default()
+        },
+        factory,
+    )
+    .expect("workers")
+}
+
+/// `POST /clips` of a video with `metadata` and `extra` parts (`telemetry`, `ground_truth`); the
+/// job id.
+async fn post_video(
+    client: &Client,
+    video: Vec<u8>,
+    metadata: Value,
+    extra: Vec<crate::support::Part<'static>>,
+) -> String {
+    let mut parts = vec![
+        ("video", Some("clip.mp4"), video),
+        ("metadata", None, metadata.to_string().into_bytes()),
+    ];
+    parts.extend(extra);
+    let (content_type, body) = multipart(&parts);
+    let (status, _, created) = client
+        .send(
+            Request::builder()
+                .method("POST")
+                .uri("/clips")
+                .header("content-type", content_type),
+            Body::from(body),
+        )
+        .await;
+    assert_eq!(status, StatusCode::ACCEPTED, "{created}");
+    created["job_id"].as_str().expect("job").to_owned()
+}
+
+/// The job's view once it succeeded or failed (two minutes at most).
+async fn wait_for_job(client: &Client, job: &str) -> Value {
+    let started = std::time::Instant::now();
+    loop {
+        let (_, view) = client
+            .json("GET", &format!("/jobs/{job}"), Value::Null)
+            .await;
+        if view["status"] == "succeeded" || view["status"] == "failed" {
+            return view;
+        }
+        assert!(started.elapsed() < Duration::from_secs(120), "{view}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
 #[tokio::test]
 async fn gopro_clip_gets_per_frame_telemetry_telemetry_priors_a_geojson_track_and_a_signed_webhook()
 {
@@ -720,52 +801,16 @@ async fn gopro_clip_gets_per_frame_telemetry_telemetry_priors_a_geojson_track_an
         .await;
     assert_eq!(status, StatusCode::BAD_REQUEST);
 
-    let factory: dashpose::worker::ComputeFactory =
-        Arc::new(|| Ok(Box::new(TelemetryEcho) as Box<dyn dashpose::worker::Compute>));
-    let pool = dashpose::worker::WorkerPool::spawn(
-        store.clone(),
-        blobs.clone(),
-        dashpose::worker::WorkerConfig {
-            threads: 1,
-            poll: Duration::from_millis(50),
-            shutdown_grace: Duration::from_secs(5),
-            name: "ingest-test".into(),
-            ..dashpose::worker::WorkerConfig::default()
-        },
-        factory,
+    let pool = echo_workers(&store, &blobs);
+    let job = post_video(
+        &client,
+        clip,
+        json!({"intrinsics": {"hfov_deg": 118}, "sampling": {"every_nth": 10}}),
+        Vec::new(),
     )
-    .expect("workers");
-    let (content_type, body) = multipart(&[
-        ("video", Some("max.mp4"), clip),
-        (
-            "metadata",
-            None,
-            br#"{"intrinsics": {"hfov_deg": 118}, "sampling": {"every_nth": 10}}"#.to_vec(),
-        ),
-    ]);
-    let (status, _, created) = client
-        .send(
-            Request::builder()
-                .method("POST")
-                .uri("/clips")
-                .header("content-type", content_type),
-            Body::from(body),
-        )
-        .await;
-    assert_eq!(status, StatusCode::ACCEPTED, "{created}");
-    let job = created["job_id"].as_str().expect("job").to_owned();
-    let started = std::time::Instant::now();
-    loop {
-        let (_, view) = client
-            .json("GET", &format!("/jobs/{job}"), Value::Null)
-            .await;
-        if view["status"] == "succeeded" {
-            break;
-        }
-        assert!(view["status"] != "failed", "{view}");
-        assert!(started.elapsed() < Duration::from_secs(120), "{view}");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+    .await;
+    let view = wait_for_job(&client, &job).await;
+    assert_eq!(view["status"], "succeeded", "{view}");
     pool.shutdown().await;
 
     // Every pair used the telemetry prior and carries its GPS distance.
@@ -789,6 +834,24 @@ async fn gopro_clip_gets_per_frame_telemetry_telemetry_priors_a_geojson_track_an
         .count();
     println!("pairs with the telemetry prior {with_prior}/31, with a GPS scale {scaled}/31");
     assert!(with_prior >= 30 && scaled >= 28, "{with_prior} {scaled}");
+    // `/poses` serves both per pair.
+    let (status, poses) = client
+        .json("GET", &format!("/jobs/{job}/poses"), Value::Null)
+        .await;
+    assert_eq!(status, StatusCode::OK);
+    let served = poses["pairs"].as_array().expect("pairs");
+    assert_eq!(served.len(), 31);
+    for (row, view) in results.iter().zip(served) {
+        assert_eq!(view["prior_source"], row.result["prior_source"], "{view}");
+        assert_eq!(view["scale_m"], row.result["scale_m"], "{view}");
+    }
+    assert_eq!(
+        served
+            .iter()
+            .filter(|p| p["prior_source"] == "telemetry")
+            .count(),
+        with_prior
+    );
 
     // The per-frame record: GPS on the frames inside the GPS record, gyro increments.
     let (status, record) = client
@@ -978,6 +1041,344 @@ async fn finished_jobs_queue_one_webhook_event_each_on_both_backends() {
             .await
             .expect("log")
             .is_empty());
+        store.close().await;
+    }
+}
+
+/// Distance sampling and side files through the service (SQLite; the store is not what is
+/// under test): a GPX side file with a 4 s stop replaces the MAX's own GPS and is aligned by
+/// the video's creation time; `every_m` keeps a frame a metre and lists the stop as skipped;
+/// `/poses` shows each pair's prior and metric scale; a clip without GPS fails its job with the
+/// reason; a broken side file is reported and ignored.
+#[tokio::test]
+async fn every_m_with_a_gpx_side_file_skips_the_stop_and_a_clip_without_gps_fails_clearly() {
+    let Some(data) = dashpose::dataset::shared_data_dir() else {
+        eprintln!("skipping: shared data not found (set DASHPOSE_DATA)");
+        return;
+    };
+    let gopro = data.join("gopro_gpmf_videos");
+    let max = std::fs::read(gopro.join("max-heromode.mp4")).expect("gopro clip");
+    let karma = std::fs::read(gopro.join("karma.mp4")).expect("karma clip");
+    if std::process::Command::new("ffmpeg")
+        .arg("-version")
+        .output()
+        .is_err()
+    {
+        eprintln!("skipping: ffmpeg is not installed");
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let url = format!("sqlite://{}", dir.path().join("every_m.db").display());
+    let (store, blobs, state) = setup(&url, dir.path(), clock()).await;
+    let client = fleet_client(&store, &state, "fleet-a").await;
+    let pool = echo_workers(&store, &blobs);
+    let created = dashpose::telemetry::video_creation_unix_s(&gopro.join("max-heromode.mp4"))
+        .expect("creation time");
+    // Clip time = file time − 1 s; stopped from clip time 3 s to 7 s.
+    let gpx = crate::telemetry::gpx_log(created - 1.0, 12.0, |t| {
+        if (4.0..8.0).contains(&t) {
+            0.0
+        } else {
+            2.0
+        }
+    });
+    // Ground truth per video frame k: yawed by YAW_PER_FRAME·k, so a pair's true rotation
+    // depends on which video frames its sampled frames are.
+    const YAW_PER_FRAME: f64 = 0.002;
+    let gt_rotation = |k: u64| Rotation3::from_euler_angles(0.0, YAW_PER_FRAME * k as f64, 0.0);
+    let poses_txt: String = (0..315u64)
+        .map(|k| {
+            let r = gt_rotation(k);
+            format!(
+                "{} {} {} 0 {} {} {} 0 {} {} {} {}\n",
+                r[(0, 0)],
+                r[(0, 1)],
+                r[(0, 2)],
+                r[(1, 0)],
+                r[(1, 1)],
+                r[(1, 2)],
+                r[(2, 0)],
+                r[(2, 1)],
+                r[(2, 2)],
+                0.05 * k as f64
+            )
+        })
+        .collect();
+    let with_stop = post_video(
+        &client,
+        max.clone(),
+        json!({"intrinsics": {"hfov_deg": 118}, "sampling": {"every_m": 1.0}}),
+        vec![
+            ("telemetry", Some("track.gpx"), gpx.into_bytes()),
+            ("ground_truth", Some("poses.txt"), poses_txt.into_bytes()),
+        ],
+    )
+    .await;
+    let no_gps = post_video(
+        &client,
+        karma,
+        json!({"intrinsics": {"hfov_deg": 118}, "sampling": {"every_m": 5.0}}),
+        Vec::new(),
+    )
+    .await;
+    let broken_side = post_video(
+        &client,
+        max,
+        json!({"intrinsics": {"hfov_deg": 118}, "sampling": {"every_nth": 30}}),
+        vec![(
+            "telemetry",
+            Some("track.txt"),
+            b"\x00\x01 neither gpx nor nmea".to_vec(),
+        )],
+    )
+    .await;
+
+    let view = wait_for_job(&client, &with_stop).await;
+    assert_eq!(view["status"], "succeeded", "{view}");
+    let (_, record) = client
+        .json("GET", &format!("/jobs/{with_stop}/telemetry"), Value::Null)
+        .await;
+    assert_eq!(record["gps_source"], "gpx", "{}", record["warnings"]);
+    assert_eq!(record["imu_axes"], "XzY");
+    let plan = &record["distance_sampling"];
+    let kept: Vec<u64> = plan["kept_source_frames"]
+        .as_array()
+        .expect("kept")
+        .iter()
+        .map(|k| k.as_u64().expect("frame"))
+        .collect();
+    let skipped = plan["skipped"].as_array().expect("skipped");
+    println!(
+        "every_m 1 with a GPX stop: kept {} of {} source frames, skipped {skipped:?}",
+        kept.len(),
+        plan["source_frames"]
+    );
+    assert_eq!(skipped.len(), 1);
+    assert_eq!(skipped[0]["reason"], "stationary");
+    let (a, b) = (
+        skipped[0]["first_source_frame"].as_u64().expect("first"),
+        skipped[0]["last_source_frame"].as_u64().expect("last"),
+    );
+    assert!(
+        (84..=96).contains(&a) && (204..=216).contains(&b),
+        "{a}..{b}"
+    );
+    assert!(kept.iter().all(|&k| k < a || k > b), "{kept:?}");
+    let frames = record["frames"].as_array().expect("frames");
+    assert_eq!(frames.len(), kept.len());
+    for (f, &k) in frames.iter().zip(&kept) {
+        assert_eq!(f["source_frame"], json!(k));
+    }
+    let (_, poses) = client
+        .json("GET", &format!("/jobs/{with_stop}/poses"), Value::Null)
+        .await;
+    let pairs = poses["pairs"].as_array().expect("pairs");
+    assert_eq!(
+        pairs.len(),
+        kept.len() - 1,
+        "consecutive pairs of kept frames"
+    );
+    for p in pairs {
+        assert_eq!(p["prior_source"], "telemetry", "{p}");
+        // Kept every 1 m at 2 m/s and 30 fps (6.7 cm a frame): each step 1.0–1.1 m.
+        let scale = p["scale_m"].as_f64().expect("scale_m");
+        assert!((0.99..1.15).contains(&scale), "{p}");
+    }
+
+    // Metrics compare each pair with the ground truth of its kept video frames.
+    let (status, metrics) = client
+        .json("GET", &format!("/jobs/{with_stop}/metrics"), Value::Null)
+        .await;
+    assert_eq!(status, StatusCode::OK, "{metrics}");
+    let per_pair = metrics["per_pair"].as_array().expect("per_pair");
+    assert_eq!(per_pair.len(), pairs.len());
+    for (m, p) in per_pair.iter().zip(pairs) {
+        let q = p["pose"]["rotation_wxyz"].as_array().expect("rotation");
+        let q: Vec<f64> = q.iter().map(|v| v.as_f64().expect("number")).collect();
+        let estimated = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            q[0], q[1], q[2], q[3],
+        ));
+        let [i, j] = [0, 1].map(|e| kept[p["frames"][e].as_u64().expect("frame") as usize]);
+        // T_j_i of camera-to-world poses: R_j_i = R_w_j^T R_w_i.
+        let truth = gt_rotation(j).inverse() * gt_rotation(i);
+        let expected = (estimated.to_rotation_matrix().inverse() * truth)
+            .angle()
+            .to_degrees();
+        let got = m["rotation_deg"].as_f64().expect("rotation_deg");
+        // acos of a trace near 1 resolves ~1e-6°; a wrong frame map is off by ≥ 0.1°.
+        assert!((got - expected).abs() < 1e-3, "{m} vs {expected}");
+    }
+
+    // The match picture of pair 1 (sampled frames 1 and 2) shows the video frames kept for
+    // them, not video frames 1 and 2: its left half is video frame kept[1], pixel for pixel.
+    let (status, png) = client
+        .get_bytes(&format!("/jobs/{with_stop}/pairs/1/matches.png"))
+        .await;
+    assert_eq!(status, StatusCode::OK);
+    let picture = image::load_from_memory(&png).expect("png").to_rgb8();
+    let decoded_dir = tempfile::tempdir().expect("tempdir");
+    let decoded = dashpose::pipeline::decode::decode_video(
+        &gopro.join("max-heromode.mp4"),
+        dashpose::pipeline::decode::Sampling::All,
+        decoded_dir.path(),
+        &dashpose::pipeline::decode::DecodeLimits::default(),
+    )
+    .expect("decode");
+    let left_is = |frame: u64| {
+        let f = image::open(&decoded[frame as usize].path)
+            .expect("frame")
+            .to_luma8();
+        f.enumerate_pixels()
+            .all(|(x, y, p)| picture.get_pixel(x, y).0[0] == p.0[0])
+    };
+    assert!(left_is(kept[1]), "video frame {} on the left", kept[1]);
+    assert!(!left_is(1), "not video frame 1");
+
+    let view = wait_for_job(&client, &no_gps).await;
+    assert_eq!(view["status"], "failed", "{view}");
+    let error = view["error"].as_str().expect("error");
+    println!("karma.mp4 under every_m: {error}");
+    assert!(
+        error.contains("sampling.every_m measures distance with GPS")
+            && error.contains("telemetry"),
+        "{error}"
+    );
+
+    let view = wait_for_job(&client, &broken_side).await;
+    assert_eq!(view["status"], "succeeded", "{view}");
+    let (_, record) = client
+        .json(
+            "GET",
+            &format!("/jobs/{broken_side}/telemetry"),
+            Value::Null,
+        )
+        .await;
+    assert_eq!(record["gps_source"], Value::Null);
+    assert_eq!(record["gps_samples"], 191, "the clip's own GPS stays");
+    let warnings = record["warnings"].to_string();
+    assert!(
+        warnings.contains("telemetry side file") && warnings.contains("ignored"),
+        "{warnings}"
+    );
+    pool.shutdown().await;
+    store.close().await;
+}
+
+/// The `telemetry` part and the resumable `telemetry` field: stored with the clip, refused
+/// with a frame archive (400) and over the limit (413), both naming `telemetry`; a resumable
+/// upload's side file waits beside its bytes and goes with them at commit.
+#[tokio::test]
+async fn telemetry_side_files_are_stored_with_the_clip_and_refused_when_oversize() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for url in urls(dir.path(), "ingest_side").await {
+        let (store, blobs, state) = setup(&url, dir.path(), clock()).await;
+        let client = fleet_client(&store, &state, "fleet-a").await;
+        let gpx = crate::telemetry::gpx_log(1.7e9, 3.0, |_| 5.0).into_bytes();
+        let send = |parts: Vec<crate::support::Part<'static>>| {
+            let (content_type, body) = multipart(&parts);
+            client.send(
+                Request::builder()
+                    .method("POST")
+                    .uri("/clips")
+                    .header("content-type", content_type),
+                Body::from(body),
+            )
+        };
+        let metadata = || ("metadata", None, METADATA.as_bytes().to_vec());
+        let (status, _, body) = send(vec![
+            ("frames", Some("f.zip"), clip_zip(3, 1)),
+            metadata(),
+            ("telemetry", Some("t.gpx"), gpx.clone()),
+        ])
+        .await;
+        assert_eq!(status, StatusCode::BAD_REQUEST, "{body}");
+        assert!(body["message"]
+            .as_str()
+            .expect("message")
+            .starts_with("telemetry"));
+        let oversize = vec![b'$'; dashpose::api::clips::MAX_TELEMETRY_BYTES + 1];
+        let (status, _, body) = send(vec![
+            (
+                "video",
+                Some("v.mp4"),
+                b"a video, as far as the API can tell".to_vec(),
+            ),
+            metadata(),
+            ("telemetry", Some("t.nmea"), oversize),
+        ])
+        .await;
+        assert_eq!(status, StatusCode::PAYLOAD_TOO_LARGE, "{body}");
+        assert!(body["message"]
+            .as_str()
+            .expect("message")
+            .starts_with("telemetry"));
+        let (status, _, created) = send(vec![
+            (
+                "video",
+                Some("v.mp4"),
+                b"a video, as far as the API can tell".to_vec(),
+            ),
+            metadata(),
+            ("telemetry", Some("t.gpx"), gpx.clone()),
+        ])
+        .await;
+        assert_eq!(status, StatusCode::ACCEPTED, "{created}");
+        let clip: ClipId = created["clip_id"]
+            .as_str()
+            .expect("id")
+            .parse()
+            .expect("uuid");
+        let side = BlobKey::clip_file(clip, dashpose::domain::spec::TELEMETRY_SIDE_FILE);
+        assert_eq!(std::fs::read(blobs.path(&side)).expect("side file"), gpx);
+
+        // Resumable: the side file rides on the create request.
+        let video = b"another video, resumable".to_vec();
+        let metadata: Value = serde_json::from_str(METADATA).expect("json");
+        let create = |telemetry: String, part: &str| {
+            client.json(
+                "POST",
+                "/uploads",
+                json!({"size": video.len(), "sha256": sha_hex(&video), "part": part,
+                       "metadata": metadata, "telemetry": telemetry}),
+            )
+        };
+        let text = String::from_utf8(gpx.clone()).expect("utf8");
+        let (status, body) = create(text.clone(), "frames").await;
+        assert_eq!(status, StatusCode::BAD_REQUEST, "{body}");
+        assert!(body["message"]
+            .as_str()
+            .expect("message")
+            .starts_with("telemetry"));
+        let too_long = "$".repeat(dashpose::api::clips::MAX_TELEMETRY_BYTES + 1);
+        let (status, body) = create(too_long, "video").await;
+        assert_eq!(status, StatusCode::PAYLOAD_TOO_LARGE, "{body}");
+        assert!(body["message"]
+            .as_str()
+            .expect("message")
+            .starts_with("telemetry"));
+        let (status, session) = create(text, "video").await;
+        assert_eq!(status, StatusCode::CREATED, "{session}");
+        let id = session["id"].as_str().expect("id").to_owned();
+        let upload: UploadId = id.parse().expect("uuid");
+        let chunks = ChunkStore::of(&blobs);
+        assert!(chunks.side_path(upload).exists(), "kept beside the bytes");
+        assert_eq!(
+            client.put(&id, 0, &video, false, None).await.0,
+            StatusCode::OK
+        );
+        let (status, created) = client.commit(&id).await;
+        assert_eq!(status, StatusCode::ACCEPTED, "{created}");
+        let clip: ClipId = created["clip_id"]
+            .as_str()
+            .expect("id")
+            .parse()
+            .expect("uuid");
+        let side = BlobKey::clip_file(clip, dashpose::domain::spec::TELEMETRY_SIDE_FILE);
+        assert_eq!(std::fs::read(blobs.path(&side)).expect("side file"), gpx);
+        assert!(
+            !chunks.side_path(upload).exists(),
+            "removed with the session's bytes"
+        );
         store.close().await;
     }
 }
