@@ -10,7 +10,9 @@
 #   3 prior-scorer              matcher without prior + the prior-aware scorer's pick of the top 100
 #   4 full                      matcher with the epipolar encoding + the scorer
 #   and prior-scorer / full with the same top-100 batch picked by MSAC (same refinement), so the
-#   scorer's gain is the network's.
+#   scorer's gain is the network's; and full with `--prior-fallback` (a pair the estimator fails
+#   on is answered by its flagged prior, as the service does; the other rows count it infinite).
+# ROWS="0 6 8" runs only those rows (indices into the list below; the peer always runs).
 # Match precision = share of matches within 3 px (Sampson) of the GT epipolar geometry; moving =
 # share of matches on moving vehicles (synthetic masks).
 # usage: bench/ablation_vs_peer.sh [LIMIT] [SYNTH_SEQ_DIR...]
@@ -32,15 +34,17 @@ runs=(
   "3 same batch, MSAC pick|--mode prior-scorer --batch-pick msac"
   "4 full (epipolar encoding + scorer)|--mode full"
   "4 same batch, MSAC pick|--mode full --batch-pick msac"
+  "4 full + prior fallback|--mode full --prior-fallback"
 )
-echo "| sequence | method | AUC@5 | AUC@10 | AUC@20 | median err (deg) | match precision | on moving vehicles | matches/pair | matching ms | total ms/pair |"
-echo "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"
+rows=${ROWS:-${!runs[*]}}
+echo "| sequence | method | AUC@5 | AUC@10 | AUC@20 | median err (deg) | failures (prior fallbacks) | match precision | on moving vehicles | matches/pair | matching ms | estimator ms | total ms/pair |"
+echo "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"
 for seq in "$shared/kitti_odom_06_f000-050" "$out/kitti06_degraded" "${synth[@]}"; do
   tag=$(echo "$seq" | tr '/' '_')
   lim=0
   case "$seq" in *training/*) lim=$limit ;; esac
   files=()
-  for k in "${!runs[@]}"; do
+  for k in $rows; do
     label=${runs[$k]%%|*}
     flags=${runs[$k]#*|}
     # shellcheck disable=SC2086
@@ -58,11 +62,12 @@ for run in runs:
     label, path = run.split("|")
     o = json.load(open(path))
     ms = o["ms_per_pair"]
+    fails = f"{o['failures']} ({o.get('prior_fallbacks', 0)})"
     print(f"| {name} ({o['pairs']}) | {label} | {o['auc5']:.4f} | {o['auc10']:.4f} | {o['auc20']:.4f} "
-          f"| {fmt(o['median_err_deg'])} | {fmt(o['match_precision'])} | {fmt(o['moving_match_share'])} "
-          f"| {o['matches_per_pair']:.0f} | {ms.get('matching', 0):.1f} | {ms.get('total', 0):.1f} |")
+          f"| {fmt(o['median_err_deg'])} | {fails} | {fmt(o['match_precision'])} | {fmt(o['moving_match_share'])} "
+          f"| {o['matches_per_pair']:.0f} | {ms.get('matching', 0):.1f} | {ms.get('ransac', 0):.1f} | {ms.get('total', 0):.1f} |")
 for label, r in json.load(open(peer)).items():
     print(f"| {name} | peer {label} | {r['auc5']:.4f} | {r['auc10']:.4f} | {r['auc20']:.4f} | {r['median_err_deg']:.3f} "
-          f"| - | - | - | - | {1000 * r['median_s_per_pair_incl_2_extractions']:.1f} |")
+          f"| - | - | - | - | - | - | {1000 * r['median_s_per_pair_incl_2_extractions']:.1f} |")
 PY
 done
