@@ -353,6 +353,8 @@ mod tests {
             pipeline: None,
             pose: Some(PoseView::new(&pose)),
             prior: None,
+            prior_source: None,
+            scale_m: None,
             confidence,
             low_confidence: confidence < crate::domain::spec::LOW_CONFIDENCE_BELOW,
             num_inliers: 10,
