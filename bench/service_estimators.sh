@@ -15,7 +15,8 @@
 # ../shared/bench/peer_relpose.py (OpenCV SIFT + MAGSAC++, SIFT + PoseLib) on the same frames
 # and pairs. Prints a markdown table and the machine's load; raw JSON goes to bench/out/.
 #   bench/service_estimators.sh
-#   COMBOS="sift+guided sift+full" WORKERS=1 bench/service_estimators.sh
+#   COMBOS="sift+guided sift+full learned+guided" WORKERS=1 bench/service_estimators.sh
+#   MAX_GAP=5 COMBOS=sift+full bench/service_estimators.sh      (quick check: 46 pairs)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source bench/common.sh
