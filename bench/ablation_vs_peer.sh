@@ -12,7 +12,8 @@
 #   and prior-scorer / full with the same top-100 batch picked by MSAC (same refinement), so the
 #   scorer's gain is the network's; and full with `--prior-fallback` (a pair the estimator fails
 #   on is answered by its flagged prior, as the service does; the other rows count it infinite).
-# ROWS="0 6 8" runs only those rows (indices into the list below; the peer always runs).
+# ROWS="0 6 8" runs only those rows (indices into the list below; the peer always runs);
+# DASHPOSE_BIN=path runs that binary instead of target/release/dashpose.
 # Match precision = share of matches within 3 px (Sampson) of the GT epipolar geometry; moving =
 # share of matches on moving vehicles (synthetic masks).
 # usage: bench/ablation_vs_peer.sh [LIMIT] [SYNTH_SEQ_DIR...]
@@ -37,6 +38,8 @@ runs=(
   "4 full + prior fallback|--mode full --prior-fallback"
 )
 rows=${ROWS:-${!runs[*]}}
+# DASHPOSE_BIN: a copied release binary, so a rebuild during the run cannot swap it.
+bin=${DASHPOSE_BIN:-target/release/dashpose}
 echo "| sequence | method | AUC@5 | AUC@10 | AUC@20 | median err (deg) | failures (prior fallbacks) | match precision | on moving vehicles | matches/pair | matching ms | estimator ms | total ms/pair |"
 echo "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"
 for seq in "$shared/kitti_odom_06_f000-050" "$out/kitti06_degraded" "${synth[@]}"; do
@@ -48,7 +51,7 @@ for seq in "$shared/kitti_odom_06_f000-050" "$out/kitti06_degraded" "${synth[@]}
     label=${runs[$k]%%|*}
     flags=${runs[$k]#*|}
     # shellcheck disable=SC2086
-    target/release/dashpose eval --sequence "$seq" --limit "$lim" $flags --json > "$out/abl${k}_$tag.json"
+    "$bin" eval --sequence "$seq" --limit "$lim" $flags --json > "$out/abl${k}_$tag.json"
     files+=("$label|$out/abl${k}_$tag.json")
   done
   $py ../shared/bench/peer_relpose.py "$seq" --limit "$lim" --methods sift+opencv_MAGSAC,sift+poselib > "$out/peer_$tag.json"
