@@ -188,7 +188,7 @@ pub struct PipelineChoice {
 impl PipelineChoice {
     /// What an upload that names neither `features` nor `estimator` gets: SIFT + the paper's
     /// estimator, the better of the two on the shared KITTI 06 frames through the service (mean
-    /// AUC@5 over clean and degraded 0.865 against guided's 0.842; README "Per-job pipeline
+    /// AUC@5 over clean and degraded 0.869 against guided's 0.842; README "Per-job pipeline
     /// choice"). Not [`PipelineChoice::default`], which is what specs stored before the choice ran.
     pub const SERVICE_DEFAULT: PipelineChoice = PipelineChoice {
         features: FeatureStage::Sift,
