@@ -169,7 +169,8 @@ pub struct PairPoseView {
     pub index: u32,
     /// `[i, j]`, sampled-frame indices.
     pub frames: [u32; 2],
-    /// `ok` or `failed`.
+    /// `ok` (estimated), `prior` (the estimator failed and the pose is the motion prior, see
+    /// `prior_fallback`) or `failed`.
     pub status: String,
     /// The pipeline that estimated the pair, `features+estimator` (e.g. `sift+full`); null
     /// for pairs estimated before jobs chose their pipeline.
@@ -195,6 +196,9 @@ pub struct PairPoseView {
     pub num_matches: u32,
     /// Why no pose was found.
     pub failure: Option<String>,
+    /// Why the estimator found no pose when `status` is `prior`: the pose is then the motion
+    /// prior, with confidence 0 (`low_confidence`).
+    pub prior_fallback: Option<String>,
 }
 
 impl PairPoseView {
@@ -202,10 +206,10 @@ impl PairPoseView {
         Self {
             index: row.pair_index,
             frames: [row.frame_i, row.frame_j],
-            status: if record.pose.is_some() {
-                "ok"
-            } else {
-                "failed"
+            status: match (&record.pose, &record.prior_fallback) {
+                (Some(_), None) => "ok",
+                (Some(_), Some(_)) => "prior",
+                (None, _) => "failed",
             }
             .to_string(),
             pipeline: record.pipeline.map(|p| p.to_string()),
@@ -218,6 +222,7 @@ impl PairPoseView {
             num_inliers: record.num_inliers,
             num_matches: record.num_matches,
             failure: record.failure.clone(),
+            prior_fallback: record.prior_fallback.clone(),
         }
     }
 }

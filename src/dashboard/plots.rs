@@ -360,6 +360,7 @@ mod tests {
             num_inliers: 10,
             num_matches: 20,
             failure: None,
+            prior_fallback: None,
         }
     }
 

@@ -365,6 +365,10 @@ pub struct PairRecord {
     /// The pipeline that estimated the pair (absent in records from before the choice).
     #[serde(default)]
     pub pipeline: Option<PipelineChoice>,
+    /// The pose is the motion prior because the estimator failed for this reason (the service
+    /// answers such pairs with their prior, confidence 0); absent for estimated poses.
+    #[serde(default)]
+    pub prior_fallback: Option<String>,
 }
 
 impl PairRecord {
@@ -433,6 +437,7 @@ mod tests {
             prior_source: None,
             scale_m: None,
             pipeline: None,
+            prior_fallback: None,
         };
         assert!(!r.is_low_confidence());
         r.confidence = LOW_CONFIDENCE_BELOW - 1e-9;

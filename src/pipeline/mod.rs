@@ -301,9 +301,13 @@ impl PipelineConfig {
             FeatureStage::Sift => FeatureKind::Sift,
             FeatureStage::Learned => FeatureKind::Learned,
         };
+        // The service answers a pair the estimator fails on with its flagged prior (README
+        // "Learned matcher and the ablation table": degraded KITTI full 0.815 → 0.844 AUC@5);
+        // `eval` keeps it off unless `--prior-fallback`.
         let mut config = Self {
             features,
             prior: true,
+            prior_fallback: true,
             ..Self::default()
         };
         match choice.estimator {

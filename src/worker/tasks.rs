@@ -455,6 +455,7 @@ pub fn pairs(
             prior_source: Some(prior_source.as_str().to_owned()),
             scale_m: telemetry_prior::gps_distance(frames, pair.i, pair.j),
             pipeline: Some(batch.pipeline),
+            prior_fallback: estimate.prior_fallback.clone(),
         };
         let matches = match_record(a, b, &estimate);
         let json = |v: serde_json::Result<serde_json::Value>| {
