@@ -247,8 +247,17 @@ async fn fail_session(state: &AppState, id: UploadId, writer: &str, err: ApiErro
 pub async fn create_upload(
     State(state): State<AppState>,
     caller: Caller,
-    body: axum::body::Bytes,
+    body: Result<axum::body::Bytes, axum::extract::rejection::BytesRejection>,
 ) -> Result<Response, ApiError> {
+    // The body limit's rejection is plain text from axum; every error here is `{code, message}`.
+    let body = body.map_err(|err| match err.status() {
+        StatusCode::PAYLOAD_TOO_LARGE => ApiError::new(
+            ErrorCode::PayloadTooLarge,
+            format!("body: larger than {MAX_CREATE_BODY_BYTES} bytes"),
+        ),
+        s if s.is_server_error() => ApiError::internal(err.body_text()),
+        _ => ApiError::new(ErrorCode::BadRequest, format!("body: {}", err.body_text())),
+    })?;
     let de = &mut serde_json::Deserializer::from_slice(&body);
     let request: CreateUpload = serde_path_to_error::deserialize(de)
         .map_err(|e| ApiError::invalid(&format!("body.{}", e.path()), e.into_inner()))?;

@@ -1356,6 +1356,16 @@ async fn telemetry_side_files_are_stored_with_the_clip_and_refused_when_oversize
             .as_str()
             .expect("message")
             .starts_with("telemetry"));
+        // Past the create body's own limit axum rejects before the handler parses; the error
+        // is still `{code, message}` naming the body.
+        let huge = "$".repeat(dashpose::api::uploads::MAX_CREATE_BODY_BYTES + 1);
+        let (status, body) = create(huge, "video").await;
+        assert_eq!(status, StatusCode::PAYLOAD_TOO_LARGE, "{body}");
+        assert_eq!(body["code"], "payload_too_large", "{body}");
+        assert!(body["message"]
+            .as_str()
+            .expect("message")
+            .starts_with("body: larger than"));
         let (status, session) = create(text, "video").await;
         assert_eq!(status, StatusCode::CREATED, "{session}");
         let id = session["id"].as_str().expect("id").to_owned();
