@@ -1064,14 +1064,28 @@ async fn real_pipeline_job_succeeds_with_every_pair_served(backend: Backend) {
     let job = body["job_id"].as_str().expect("job").to_string();
     let view = svc.wait_final(&job).await;
     let (_, poses) = svc.get(&format!("/jobs/{job}/poses")).await;
-    // SIFT has landed: the job succeeds and every planned pair is served, each with a pose or
-    // the reason it has none (these tiny frames may be too plain for some pairs).
+    // SIFT has landed: the job succeeds and every planned pair is served, each with an
+    // estimated pose, or its prior with the reason the estimator gave up (these tiny frames may
+    // be too plain for some pairs), or, without a prior, the failure.
     assert_eq!(view["status"], "succeeded", "{view}");
     let pairs = poses["pairs"].as_array().expect("pairs");
     assert_eq!(pairs.len(), 2);
     for pair in pairs {
+        let same_rotation = |a: &Value, b: &Value| {
+            let q = |v: &Value| -> Vec<f64> {
+                v["rotation_wxyz"].as_array().map_or(Vec::new(), |q| {
+                    q.iter().filter_map(|x| x.as_f64()).collect()
+                })
+            };
+            let (qa, qb) = (q(a), q(b));
+            qa.len() == 4 && qa.iter().zip(&qb).all(|(x, y)| (x - y).abs() < 1e-9)
+        };
+        let answered_by_prior = pair["status"] == "prior"
+            && pair["prior_fallback"].is_string()
+            && same_rotation(&pair["pose"], &pair["prior"])
+            && pair["low_confidence"] == true;
         assert!(
-            pair["status"] == "ok" || pair["failure"].is_string(),
+            pair["status"] == "ok" || answered_by_prior || pair["failure"].is_string(),
             "{pair}"
         );
         // The service always runs the motion prior: every pair carries one, a unit quaternion.

@@ -14,6 +14,8 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr_free::gaussian;
 
+use dashpose::api::time::rfc3339_from_millis;
+use dashpose::domain::UnixMillis;
 use dashpose::geometry::{pose_auc, RelativePose};
 use dashpose::pipeline::{Pipeline, PipelineConfig};
 use dashpose::telemetry::prior::{combine, gyro_rotation, pair_prior};
@@ -454,41 +456,16 @@ pub fn gpx_log(start: f64, seconds: f64, speed: impl Fn(f64) -> f64) -> String {
     while (k as f64) * 0.1 <= seconds {
         let t = k as f64 * 0.1;
         let unix = start + t;
-        let (days, secs) = ((unix / 86_400.0).floor(), unix.rem_euclid(86_400.0));
-        let (y, m, d) = civil_from_days(days as i64);
+        let time = rfc3339_from_millis(UnixMillis((unix * 1000.0).round() as i64));
         out.push_str(&format!(
-            r#"<trkpt lat="{:.8}" lon="-117.3273"><ele>10</ele><time>{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:06.3}Z</time></trkpt>"#,
+            r#"<trkpt lat="{:.8}" lon="-117.3273"><ele>10</ele><time>{time}</time></trkpt>"#,
             33.1268 + north / 111_195.0,
-            (secs / 3600.0).floor(),
-            (secs % 3600.0 / 60.0).floor(),
-            secs % 60.0
         ));
         north += speed(t) * 0.1;
         k += 1;
     }
     out.push_str("</trkseg></trk></gpx>");
     out
-}
-
-/// Date of a day count since 1970-01-01 (Howard Hinnant's algorithm).
-fn civil_from_days(z: i64) -> (i64, i64, i64) {
-    let z = z + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z - era * 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    (
-        if m <= 2 {
-            yoe + era * 400 + 1
-        } else {
-            yoe + era * 400
-        },
-        m,
-        d,
-    )
 }
 
 /// `every_m` on the MAX's own GPS (walking ~1.3 m/s, no stop), and on a side file with a 4 s
