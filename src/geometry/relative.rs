@@ -344,7 +344,8 @@ pub fn estimate_relative_pose_with<C: Consensus<EssentialModel>>(
 /// Chunk `chunk` of the fixed hypothesis batch of `options` (`max_iterations` samples in total, in
 /// chunks of [`BATCH_CHUNK_SAMPLES`], chunk `c` seeded [`chunk_seed`]`(seed, c)`; scored by
 /// `options.consensus`; each chunk keeps its `top_k` best). Chunks are independent, so a caller
-/// may run them on any threads and merge them ([`super::ransac::merge_chunks`]): the batch is the same either way.
+/// may run them on any threads and merge them ([`super::ransac::merge_chunks`]): the batch is
+/// the same either way.
 pub fn relative_pose_hypotheses(
     data: &Correspondences,
     options: &RansacOptions,

@@ -4,7 +4,8 @@
 //! `models/scorer.md`) picks the final one from that batch; the pick is refined on its inliers.
 //!
 //! ```text
-//! matches ─► Correspondences ─► 8 chunks × 125 six-point samples (rayon), inlier count ─► top 100 = batch
+//! matches ─► Correspondences ─► 8 chunks × 125 six-point samples (rayon), inlier count
+//!         ─► top 100 = batch
 //! batch ─► per hypothesis: inlier CDF (64) │ prior Sampson of the 6 seeds (6) + pose-to-prior
 //!          angles (2) │ seed descriptors (D)
 //!       ─► scorer.onnx (normalised across the batch) ─► logits ─► argmax ─► LO + polish ─► pose
