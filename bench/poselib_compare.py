@@ -14,13 +14,15 @@ estimators run alternately on each problem so that machine load affects both ali
 
 usage (from the crate root):
   python3 -m venv bench/.venv && bench/.venv/bin/pip install poselib numpy
-  bench/.venv/bin/python bench/poselib_compare.py [--problems 100] [--settings 500:0,...]
+  bench/.venv/bin/python bench/poselib_compare.py [--problems 100] [--seeds 1] [--settings 500:0,...]
 """
 import argparse, json, os, subprocess, sys, time
 
 import numpy as np
 import poselib
 
+# Seed of run s of problem i: i + SEED_STRIDE * s (s = 0 keeps the single-seed runs' seeds).
+SEED_STRIDE = 1_000_003
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 THRESHOLDS_DEG = (5, 10, 20)
 
@@ -67,6 +69,10 @@ def main():
     ap.add_argument("--min-iters", type=int, default=100)
     ap.add_argument("--confidence", type=float, default=0.9999)
     ap.add_argument("--out", default=os.path.join(ROOT, "bench", "out", "poselib"))
+    ap.add_argument("--seeds", type=int, default=1,
+                    help="RANSAC seeds per problem for both estimators (problem i, seed s runs with "
+                         "seed i + 1000003 s); AUCs pool every run, and the spread of the per-seed "
+                         "ΔAUC@5 shows how much of a difference is sampling luck")
     ap.add_argument("--no-build", action="store_true")
     args = ap.parse_args()
 
@@ -90,7 +96,11 @@ def main():
         problems = json.load(open(os.path.join(folder, "problems.json")))
         ours_err, ours_ms, ours_inl, pl_err, pl_ms, pl_inl = [], [], [], [], [], []
         ours_it, pl_it = [], []
-        for i, p in enumerate(problems):
+        ours_seed_err = [[] for _ in range(args.seeds)]
+        pl_seed_err = [[] for _ in range(args.seeds)]
+        runs = [(i, p, s) for i, p in enumerate(problems) for s in range(args.seeds)]
+        for i, p, s in runs:
+            seed = i + SEED_STRIDE * s
             path = os.path.join(folder, p["file"])
             m = np.loadtxt(path, ndmin=2)
             R_gt = np.array(p["R"]).reshape(3, 3)
@@ -101,32 +111,37 @@ def main():
             cmd = [dashpose, "relpose", "--matches", path, "--intrinsics", f"{fx},{fy},{cx},{cy}",
                    "--threshold", str(args.threshold), "--max-iters", str(args.max_iters),
                    "--min-iters", str(args.min_iters), "--confidence", str(args.confidence),
-                   "--seed", str(i), "--json"]
+                   "--seed", str(seed), "--json"]
             res = subprocess.run(cmd, capture_output=True, text=True)
             if res.returncode == 0:
                 out = json.loads(res.stdout)
                 R = np.array(out["R"]).reshape(3, 3)
                 ours_err.append(pose_error_deg(R, np.array(out["t"]), R_gt, t_gt))
+                ours_seed_err[s].append(ours_err[-1])
                 ours_ms.append(out["ms"])
                 ours_inl.append(out["inliers"])
                 ours_it.append(out["iterations"])
             else:
                 ours_err.append(np.inf)
+                ours_seed_err[s].append(np.inf)
                 print(f"dashpose failed on {path}: {res.stderr.strip()}", file=sys.stderr)
 
-            opt = dict(ransac_opt, seed=i)
+            opt = dict(ransac_opt, seed=seed)
             x1 = np.ascontiguousarray(m[:, :2])
             x2 = np.ascontiguousarray(m[:, 2:])
             t0 = time.perf_counter()
             pose, info = poselib.estimate_relative_pose(x1, x2, cam, cam, opt, {})
             pl_ms.append((time.perf_counter() - t0) * 1e3)
             pl_err.append(pose_error_deg(pose.R, np.asarray(pose.t), R_gt, t_gt))
+            pl_seed_err[s].append(pl_err[-1])
             pl_inl.append(info["num_inliers"])
             pl_it.append(info["iterations"])
 
         ours_auc, pl_auc = pose_auc(ours_err), pose_auc(pl_err)
+        seed_delta5 = [pose_auc(a)[0] - pose_auc(b)[0] for a, b in zip(ours_seed_err, pl_seed_err)]
         row = {
-            "n": n, "outliers": ratio, "problems": len(problems),
+            "n": n, "outliers": ratio, "problems": len(problems), "seeds": args.seeds,
+            "delta_auc5_per_seed": seed_delta5,
             "dashpose": {"auc": ours_auc, "median_ms": float(np.median(ours_ms)) if ours_ms else None,
                          "median_err_deg": float(np.median(ours_err)), "failures": int(np.sum(np.isinf(ours_err))),
                          "mean_inliers": float(np.mean(ours_inl)) if ours_inl else 0.0,
@@ -143,15 +158,16 @@ def main():
     with open(os.path.join(args.out, "results.json"), "w") as f:
         json.dump({"options": ransac_opt, "rows": rows}, f, indent=2)
 
-    print("| N | outliers | dashpose AUC@5/10/20 | PoseLib AUC@5/10/20 | ΔAUC@5/10/20 | dashpose median ms | PoseLib median ms | time ratio |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| N | outliers | dashpose AUC@5/10/20 | PoseLib AUC@5/10/20 | ΔAUC@5/10/20 | per-seed ΔAUC@5 min…max | dashpose median ms | PoseLib median ms | time ratio |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         a, b = r["dashpose"], r["poselib"]
         fmt = lambda v: "/".join(f"{x:.3f}" for x in v)
         delta = [x - y for x, y in zip(a["auc"], b["auc"])]
         ratio = a["median_ms"] / b["median_ms"] if a["median_ms"] else float("nan")
         print(f"| {r['n']} | {int(r['outliers'] * 100)} % | {fmt(a['auc'])} | {fmt(b['auc'])} | "
-              f"{'/'.join(f'{d:+.3f}' for d in delta)} | {a['median_ms']:.2f} | {b['median_ms']:.2f} | {ratio:.2f}× |")
+              f"{'/'.join(f'{d:+.3f}' for d in delta)} | "
+              f"{min(r['delta_auc5_per_seed']):+.3f}…{max(r['delta_auc5_per_seed']):+.3f} | {a['median_ms']:.2f} | {b['median_ms']:.2f} | {ratio:.2f}× |")
 
 
 if __name__ == "__main__":

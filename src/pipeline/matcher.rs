@@ -131,8 +131,7 @@ impl Sinkhorn {
         for _ in 0..iters {
             for i in 0..rows {
                 let row = &self.k[i * cols..(i + 1) * cols];
-                let s: f32 = row.iter().zip(&self.b).map(|(k, b)| k * b).sum();
-                self.a[i] = mu(i) / s;
+                self.a[i] = mu(i) / dot(row, &self.b);
             }
             self.col_sums.fill(0.0);
             for i in 0..rows {
@@ -271,6 +270,24 @@ impl LearnedMatcher {
     }
 }
 
+/// Lanes of [`dot`]'s independent partial sums.
+const DOT_LANES: usize = 8;
+
+/// `Σ xᵢ yᵢ` in [`DOT_LANES`] partial sums: a plain iterator sum is one serial chain of float
+/// additions (the compiler may not reorder them), which made the Sinkhorn row pass its slowest
+/// part; independent lanes let it vectorise.
+fn dot(x: &[f32], y: &[f32]) -> f32 {
+    let mut lanes = [0.0f32; DOT_LANES];
+    let (xc, yc) = (x.chunks_exact(DOT_LANES), y.chunks_exact(DOT_LANES));
+    let tail: f32 = xc.remainder().iter().zip(yc.remainder()).map(|(p, q)| p * q).sum();
+    for (xs, ys) in xc.zip(yc) {
+        for ((l, p), q) in lanes.iter_mut().zip(xs).zip(ys) {
+            *l += p * q;
+        }
+    }
+    lanes.iter().sum::<f32>() + tail
+}
+
 fn descriptor_distance(x: &[f32], y: &[f32]) -> f32 {
     x.iter()
         .zip(y)
@@ -316,6 +333,18 @@ mod tests {
                 (z(i, j) + u[i] + v[j] - norm).exp()
             })
             .collect()
+    }
+
+    #[test]
+    fn lane_dot_equals_the_plain_sum_at_every_length() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        for len in [0, 1, 7, 8, 9, 17, 1025] {
+            let x: Vec<f32> = (0..len).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            let y: Vec<f32> = (0..len).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            let plain: f64 = x.iter().zip(&y).map(|(p, q)| (p * q) as f64).sum();
+            // Only the order of f32 additions differs: a few ulps of the sum's magnitude.
+            assert!((dot(&x, &y) as f64 - plain).abs() < 1e-4, "len {len}");
+        }
     }
 
     #[test]

@@ -40,7 +40,8 @@ def main():
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
     ck = torch.load(a.ckpt, weights_only=False)
-    net = Matcher()
+    # Checkpoints before the size options hold the default network and no "config".
+    net = Matcher(**ck.get("config", {}))
     net.load_state_dict(ck["model"])
     net.eval()
     exported = Exported(net).eval()

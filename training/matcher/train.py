@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from .data import KEYPOINTS, ground_truth, load_split
-from .model import Matcher, extract_matches
+from .model import DIM, HEADS, LAYERS, Matcher, extract_matches
 from regressor.geometry import relative_pose
 
 GAPS = np.arange(3, 14)
@@ -220,6 +220,9 @@ def main():
     ap.add_argument("--val-every", type=int, default=250)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--dim", type=int, default=DIM, help="attention width")
+    ap.add_argument("--layers", type=int, default=LAYERS, help="rounds of self + cross attention")
+    ap.add_argument("--heads", type=int, default=HEADS)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -230,12 +233,16 @@ def main():
           f"val: {len(val_seqs)} sequences", flush=True)
     vrng = np.random.default_rng(7)
     val_pairs = [random_pair(vrng, val_seqs) + (int(vrng.integers(1 << 30)),) for _ in range(VAL_PAIRS)]
-    net = Matcher()
+    # The size travels with every checkpoint, so export and resume rebuild the same network.
+    config = {"dim": args.dim, "layers": args.layers, "heads": args.heads}
+    net = Matcher(**config)
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
     step, best = 0, float("inf")
     last = os.path.join(args.run_dir, "last.pt")
     if args.resume and os.path.exists(last):
         ck = torch.load(last, weights_only=False)
+        if ck.get("config", config) != config:
+            raise SystemExit(f"{last} holds a {ck['config']} network, not {config}")
         net.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         step, best = ck["step"], ck["best"]
@@ -266,7 +273,7 @@ def main():
             rec = {"step": step, "val": v}
             print(json.dumps(rec), flush=True)
             log.write(json.dumps(rec) + "\n")
-            ck = {"model": net.state_dict(), "opt": opt.state_dict(), "step": step, "best": best}
+            ck = {"model": net.state_dict(), "opt": opt.state_dict(), "step": step, "best": best, "config": config}
             if v["loss"] < best:
                 best = v["loss"]
                 ck["best"] = best
@@ -275,7 +282,7 @@ def main():
             os.replace(last + ".tmp", last)
         log.flush()
     v = validate(net, val_pairs)
-    ck = {"model": net.state_dict(), "opt": opt.state_dict(), "step": step, "best": min(best, v["loss"])}
+    ck = {"model": net.state_dict(), "opt": opt.state_dict(), "step": step, "best": min(best, v["loss"]), "config": config}
     if v["loss"] < best:
         torch.save(ck, os.path.join(args.run_dir, "best.pt"))
     torch.save(ck, last)
