@@ -279,7 +279,12 @@ const DOT_LANES: usize = 8;
 fn dot(x: &[f32], y: &[f32]) -> f32 {
     let mut lanes = [0.0f32; DOT_LANES];
     let (xc, yc) = (x.chunks_exact(DOT_LANES), y.chunks_exact(DOT_LANES));
-    let tail: f32 = xc.remainder().iter().zip(yc.remainder()).map(|(p, q)| p * q).sum();
+    let tail: f32 = xc
+        .remainder()
+        .iter()
+        .zip(yc.remainder())
+        .map(|(p, q)| p * q)
+        .sum();
     for (xs, ys) in xc.zip(yc) {
         for ((l, p), q) in lanes.iter_mut().zip(xs).zip(ys) {
             *l += p * q;
