@@ -22,17 +22,8 @@ cd "$(dirname "$0")/.."
 source bench/common.sh
 combos=${COMBOS:-sift+guided sift+full}
 max_gap=${MAX_GAP:-13}
-bin=${CARGO_TARGET_DIR:-target}/release/dashpose
-data=$(mktemp -d /tmp/dashpose-estimators.XXXXXX)
-port=$($py -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')
-token=$("$bin" keys create --back-office --data-dir "$data" 2>/dev/null)
-auth="Authorization: Bearer $token"
-"$bin" serve --listen "127.0.0.1:$port" --data-dir "$data" --workers "${WORKERS:-1}" \
-  2>"$data/serve.log" &
-server=$!
-trap 'kill -TERM $server 2>/dev/null; wait $server 2>/dev/null; rm -rf "$data"' EXIT
-for _ in $(seq 100); do curl -fsS "127.0.0.1:$port/healthz" >/dev/null 2>&1 && break; sleep 0.1; done
-field() { $py -c "import json,sys; print(json.load(sys.stdin)[\"$1\"])"; }
+source bench/serve.sh
+serve_start dashpose-estimators
 echo "load before: $(cut -d' ' -f1-3 /proc/loadavg) ($(nproc) cores)"
 rows=()
 for variant in clean degraded; do
@@ -55,11 +46,7 @@ PY
     created=$(curl -fsS -H "$auth" -F "frames=@$zip" -F "metadata=$meta" -F "ground_truth=@$seq/poses.txt" \
       "127.0.0.1:$port/clips")
     job=$(echo "$created" | field job_id)
-    while :; do
-      status=$(curl -fsS -H "$auth" "127.0.0.1:$port/jobs/$job" | field status)
-      case "$status" in succeeded|failed|canceled) break ;; esac
-      sleep 0.5
-    done
+    status=$(wait_job "$job" 0.5)
     end=$(date +%s.%N)
     tag=${variant}_${features}_${estimator}
     curl -fsS -H "$auth" "127.0.0.1:$port/jobs/$job" > "$out/service_job_$tag.json"

@@ -19,25 +19,12 @@ part=frames
 case "$clip" in *.mp4|*.mov|*.mkv|*.avi) part=video ;; esac
 command -v wrk >/dev/null || { echo "wrk is missing: apt-get install wrk" >&2; exit 2; }
 cargo build --release --quiet --bin dashpose
-bin=${CARGO_TARGET_DIR:-target}/release/dashpose
-data=$(mktemp -d /tmp/dashpose-bench.XXXXXX)
-port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')
-token=$("$bin" keys create --back-office --data-dir "$data" 2>/dev/null)
-auth="Authorization: Bearer $token"
-"$bin" serve --listen "127.0.0.1:$port" --data-dir "$data" --workers "${WORKERS:-1}" \
-  --max-uploads-per-key 64 2>"$data/serve.log" &
-server=$!
-trap 'kill -TERM $server 2>/dev/null; wait $server 2>/dev/null; rm -rf "$data"' EXIT
-for _ in $(seq 100); do curl -fsS "127.0.0.1:$port/healthz" >/dev/null 2>&1 && break; sleep 0.1; done
+source bench/serve.sh
+serve_start dashpose-bench --max-uploads-per-key 64
 upload() { curl -fsS -H "$auth" -F "$part=@$clip" -F "metadata=$meta" "127.0.0.1:$port/clips"; }
-field() { python3 -c "import json,sys; print(json.load(sys.stdin)[\"$1\"])"; }
 start=$(date +%s.%N)
 job=$(upload | field job_id)
-while :; do
-  status=$(curl -fsS -H "$auth" "127.0.0.1:$port/jobs/$job" | field status)
-  case "$status" in succeeded|failed|canceled) break ;; esac
-  sleep 0.2
-done
+status=$(wait_job "$job")
 end=$(date +%s.%N)
 echo "job $job: $status, upload → done $(python3 -c "print(f'{$end-$start:.2f}')") s"
 curl -fsS -H "$auth" "127.0.0.1:$port/jobs/$job" | python3 -c 'import json,sys; j=json.load(sys.stdin); print("progress", j["progress"], "timings ms", j["timings"], "error", j["error"])'
