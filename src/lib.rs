@@ -23,6 +23,8 @@ pub mod domain;
 pub mod eval;
 /// Deterministic crash points (`DASHPOSE_CRASH_AT`) for the crash suite; no-ops otherwise.
 pub mod failpoint;
+/// Fuzz entry points (one per outside-input parser) shared by `cargo fuzz` and the in-suite harness.
+pub mod fuzzing;
 /// Two-view geometry: minimal solvers, Sampson distance, RANSAC, pose errors, AUC. nalgebra only.
 pub mod geometry;
 /// Resumable uploads, the byte half: chunk files under `uploads/`, expiry of abandoned sessions.

@@ -1,7 +1,8 @@
 //! A stable-Rust randomized harness over the parsers that take outside input: KITTI poses,
 //! calibration, the two pair-file formats, upload metadata, frame archives (zip/tar listing) and
-//! the whole multipart ingest (`POST /clips` through the router). `cargo fuzz` needs a nightly
-//! toolchain and `cargo-fuzz`, which this project's CI does not have; this harness is the stand-in.
+//! the whole multipart ingest (`POST /clips` through the router). It calls the same entry points
+//! (`dashpose::fuzzing`) as the coverage-guided `cargo fuzz` targets in `fuzz/` (nightly,
+//! libFuzzer; `scripts/fuzz.sh`), and is the fast check that runs with the suite on stable.
 //!
 //! Each target starts from the committed seed corpus `fuzz/corpus/<target>/` and applies seeded
 //! mutations (bit flips, byte insertions and deletions, truncation, chunk duplication, splices
@@ -12,20 +13,11 @@
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
 
-use axum::body::Body;
-use axum::http::{Request, StatusCode};
+use axum::http::StatusCode;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use tower::ServiceExt;
 
-use dashpose::api::{self, AppState};
-use dashpose::blobs::Blobs;
-use dashpose::domain::spec::ClipSource;
-use dashpose::domain::Scope;
-use dashpose::pipeline::decode::{inspect_archive, sniff_format, DecodeLimits};
-use dashpose::store::{Store, StoreOptions};
-
-use crate::support::{api_token, bearer};
+use dashpose::fuzzing::{self, Ingest};
 
 /// Mutations per target in the suite's short run (each a few microseconds, the ingest ~1 ms).
 const DEFAULT_ITERS: usize = 3000;
@@ -58,10 +50,12 @@ fn iterations(default: usize) -> usize {
         .unwrap_or(default)
 }
 
+fn corpus_root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fuzz/corpus")
+}
+
 fn corpus(target: &str) -> Vec<Vec<u8>> {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("fuzz/corpus")
-        .join(target);
+    let dir = corpus_root().join(target);
     let mut seeds: Vec<(PathBuf, Vec<u8>)> = std::fs::read_dir(&dir)
         .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -144,56 +138,55 @@ fn fuzz(target: &str, seed: u64, iters: usize, mut parse: impl FnMut(&[u8])) {
     }
 }
 
-fn text(bytes: &[u8]) -> String {
-    String::from_utf8_lossy(bytes).into_owned()
+#[test]
+fn every_corpus_folder_has_a_cargo_fuzz_target_and_an_entry_point() {
+    let names = |dir: PathBuf, strip: &str| {
+        let mut names: Vec<String> = std::fs::read_dir(&dir)
+            .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+            .filter_map(|e| e.ok())
+            .filter_map(|e| e.file_name().into_string().ok())
+            .filter_map(|n| n.strip_suffix(strip).map(str::to_owned))
+            .collect();
+        names.sort();
+        names
+    };
+    let folders = names(corpus_root(), "");
+    let targets = names(corpus_root().join("../fuzz_targets"), ".rs");
+    assert_eq!(
+        folders,
+        fuzzing::TARGETS,
+        "corpus folders vs dashpose::fuzzing::TARGETS"
+    );
+    assert_eq!(
+        targets,
+        fuzzing::TARGETS,
+        "fuzz/fuzz_targets/*.rs vs dashpose::fuzzing::TARGETS"
+    );
 }
 
 #[test]
 fn text_parsers_return_errors_and_never_panic_on_mutated_input() {
     let iters = iterations(DEFAULT_ITERS);
-    fuzz("poses", 1, iters, |b| {
-        let _ = dashpose::dataset::parse_poses(&text(b), "poses.txt");
-    });
-    fuzz("calib", 2, iters, |b| {
-        let _ = dashpose::dataset::parse_calib(&text(b), "calib.txt");
-    });
-    fuzz("pairs", 3, iters, |b| {
-        let _ = dashpose::dataset::parse_pairs(&text(b), "pairs.txt");
-    });
-    fuzz("superglue_pairs", 4, iters, |b| {
-        let _ = dashpose::dataset::parse_superglue_pairs(&text(b), "pairs.txt");
-    });
-    fuzz("metadata", 5, iters, |b| {
-        for source in [ClipSource::Video, ClipSource::Zip] {
-            let _ = api::metadata::validate_metadata(b, source);
-        }
-    });
+    fuzz("poses", 1, iters, fuzzing::poses);
+    fuzz("calib", 2, iters, fuzzing::calib);
+    fuzz("pairs", 3, iters, fuzzing::pairs);
+    fuzz("superglue_pairs", 4, iters, fuzzing::superglue_pairs);
+    fuzz("metadata", 5, iters, fuzzing::metadata);
 }
 
 #[test]
 fn archive_listing_returns_errors_and_never_panics_on_mutated_archives() {
     let dir = tempfile::tempdir().expect("dir");
     let path = dir.path().join("clip");
-    let limits = DecodeLimits::default();
     fuzz("archive", 6, iterations(DEFAULT_ITERS / 3), |b| {
-        std::fs::write(&path, b).expect("write");
-        if let Ok(format) = sniff_format(&path) {
-            let _ = inspect_archive(&path, format, &limits);
-        }
+        fuzzing::archive(&path, b).expect("write scratch");
     });
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn multipart_ingest_never_answers_5xx_on_mutated_uploads() {
     let dir = tempfile::tempdir().expect("dir");
-    let url = format!("sqlite://{}", dir.path().join("fuzz.db").display());
-    let store = Store::connect(&url, StoreOptions::default())
-        .await
-        .expect("connect");
-    store.migrate().await.expect("migrate");
-    let token = api_token(&store, &Scope::Fleet("fuzz".into())).await;
-    let blobs = Blobs::open(dir.path().join("data")).expect("blobs");
-    let state = AppState::new(store, blobs, 1 << 20, DecodeLimits::default());
+    let ingest = Ingest::open(dir.path()).await.expect("ingest");
     let seeds = corpus("multipart");
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     let mut statuses = std::collections::BTreeMap::new();
@@ -203,19 +196,7 @@ async fn multipart_ingest_never_answers_5xx_on_mutated_uploads() {
         } else {
             mutate(&mut rng, &seeds)
         };
-        let request = Request::post("/clips")
-            .header(
-                "content-type",
-                "multipart/form-data; boundary=fuzz-boundary",
-            )
-            .header("authorization", bearer(&token))
-            .body(Body::from(body.clone()))
-            .expect("request");
-        let response = api::router(state.clone())
-            .oneshot(request)
-            .await
-            .expect("router");
-        let status = response.status();
+        let status = ingest.post(body.clone()).await;
         *statuses.entry(status.as_u16()).or_insert(0u32) += 1;
         if status.is_server_error() {
             let path = std::env::temp_dir().join(format!("dashpose-fuzz-multipart-{k}.bin"));
