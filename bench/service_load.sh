@@ -3,7 +3,10 @@
 # fresh SQLite data directory and a back-office API key, uploads one frame archive and waits for its
 # job (upload → done), queues BACKLOG (default 8) more uploads of it so the workers are busy, then
 # from this second process loads, with wrk and the key:
-#   1. `GET /jobs/{id}/poses` of the finished job while the workers run the backlog;
+#   1. `GET /jobs/{id}/poses` of the finished job while the workers run the backlog (its answer
+#      is cached: a succeeded job never changes);
+#   1b. with BACKLOG > 0, `GET /jobs/{id}/poses` of the first backlog job once it is running with
+#      at least RUNNING_MIN_DONE (default 50) of its progress done (uncached: decoded per request);
 #   2. `POST /clips` (the same archive, a new job each time) while the workers run.
 # Bounded: WRK_SECONDS (default 10) per phase, WRK_CONNECTIONS (default 16) for reads and
 # WRK_POST_CONNECTIONS (default 4) for uploads, on WRK_THREADS (default 2), loopback only.
@@ -41,10 +44,29 @@ done
 end=$(date +%s.%N)
 echo "job $job: $status, upload → done $(python3 -c "print(f'{$end-$start:.2f}')") s"
 curl -fsS -H "$auth" "127.0.0.1:$port/jobs/$job" | python3 -c 'import json,sys; j=json.load(sys.stdin); print("progress", j["progress"], "timings ms", j["timings"], "error", j["error"])'
-for _ in $(seq "${BACKLOG:-8}"); do upload >/dev/null; done
+running=
+for _ in $(seq "${BACKLOG:-8}"); do
+  id=$(upload | field job_id)
+  running=${running:-$id}
+done
 echo "== phase 1: GET /jobs/{id}/poses while the workers run a backlog of ${BACKLOG:-8} jobs"
 wrk -t"${WRK_THREADS:-2}" -c"${WRK_CONNECTIONS:-16}" -d"${WRK_SECONDS:-10}s" --latency \
   -H "$auth" "http://127.0.0.1:$port/jobs/$job/poses"
+if [ -n "$running" ]; then
+  for _ in $(seq 600); do
+    state=$(curl -fsS -H "$auth" "127.0.0.1:$port/jobs/$running" |
+      python3 -c 'import json,sys; j=json.load(sys.stdin); print(j["status"], j["progress"]["done"], j["progress"]["total"])')
+    read -r st done_n _ <<<"$state"
+    [ "$st" = running ] && [ "$done_n" -ge "${RUNNING_MIN_DONE:-50}" ] && break
+    case "$st" in succeeded|failed|canceled) break ;; esac
+    sleep 0.2
+  done
+  echo "== phase 1b: GET /jobs/{id}/poses of a running backlog job (status, done, total at the start: $state)"
+  wrk -t"${WRK_THREADS:-2}" -c"${WRK_CONNECTIONS:-16}" -d"${WRK_SECONDS:-10}s" --latency \
+    -H "$auth" "http://127.0.0.1:$port/jobs/$running/poses"
+  curl -fsS -H "$auth" "127.0.0.1:$port/jobs/$running" |
+    python3 -c 'import json,sys; j=json.load(sys.stdin); print("after phase 1b:", j["status"], j["progress"])'
+fi
 # The multipart body of phase 2, built once; wrk sends it as is.
 boundary=dashpose-bench-boundary
 python3 - "$clip" "$meta" "$part" "$boundary" >"$data/body.bin" <<'PY'
