@@ -7,9 +7,9 @@
 #   scripts/fuzz.sh                  every target for DASHPOSE_FUZZ_SECONDS (default 20) each
 #   scripts/fuzz.sh poses calib      just these
 #
-# Needs the nightly toolchain (cargo fuzz builds with -Zsanitizer); fails, rather than skipping,
-# when it is missing. Installs cargo-fuzz when absent. libFuzzer writes the inputs it finds
-# interesting to the first corpus directory it is given: that is a temp dir here, so the run never
+# Runs on the nightly toolchain (cargo fuzz builds with -Zsanitizer), or on stable told to accept
+# -Z flags when there is no nightly; never skips. Installs cargo-fuzz when absent. libFuzzer
+# writes the inputs it finds interesting to the first corpus directory it is given: that is a temp dir here, so the run never
 # adds files to the committed corpus (copy one in by hand when it is worth keeping).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -19,12 +19,18 @@ SECONDS_PER_TARGET=${DASHPOSE_FUZZ_SECONDS:-20}
 # router, takes about a millisecond).
 PER_INPUT_TIMEOUT_S=10
 
-if ! cargo +nightly --version >/dev/null 2>&1; then
-    echo "scripts/fuzz.sh: no nightly toolchain (cargo fuzz needs one): rustup toolchain install nightly" >&2
-    exit 1
+# cargo fuzz passes -Z flags (the sanitizer) to rustc, which only a nightly toolchain accepts. This
+# machine's image has one; where it does not, the stable toolchain is told to accept them
+# (RUSTC_BOOTSTRAP=1; its rust-std ships the same sanitizer runtimes) rather than skipping the run.
+if cargo +nightly --version >/dev/null 2>&1; then
+    toolchain=(+nightly)
+else
+    echo "scripts/fuzz.sh: no nightly toolchain; using stable with RUSTC_BOOTSTRAP=1" >&2
+    toolchain=()
+    export RUSTC_BOOTSTRAP=1
 fi
-if ! cargo +nightly fuzz --version >/dev/null 2>&1; then
-    cargo +nightly install cargo-fuzz --locked
+if ! cargo "${toolchain[@]}" fuzz --version >/dev/null 2>&1; then
+    cargo "${toolchain[@]}" install cargo-fuzz --locked
 fi
 
 if [ $# -gt 0 ]; then
@@ -42,12 +48,12 @@ trap 'rm -rf "$scratch"' EXIT
 cd fuzz
 # One build for all targets (the runs below then find it up to date). Release with debug
 # assertions and AddressSanitizer, cargo fuzz's defaults.
-cargo +nightly fuzz build
+cargo "${toolchain[@]}" fuzz build
 for target in "${targets[@]}"; do
     mkdir -p "$scratch/corpus/$target" "$scratch/tmp/$target"
     log="$scratch/$target.log"
     # TMPDIR: the targets' scratch dirs (never dropped, libFuzzer exits without destructors).
-    if ! TMPDIR="$scratch/tmp/$target" cargo +nightly fuzz run "$target" \
+    if ! TMPDIR="$scratch/tmp/$target" cargo "${toolchain[@]}" fuzz run "$target" \
         "$scratch/corpus/$target" "corpus/$target" -- \
         -max_total_time="$SECONDS_PER_TARGET" -timeout="$PER_INPUT_TIMEOUT_S" \
         -print_final_stats=1 >"$log" 2>&1; then
