@@ -357,16 +357,23 @@ where
 
     let top = top.into_sorted();
     // A batch scorer may overrule the in-loop ranking; its pick is refined like any final model.
-    let chosen = match consensus.select(&top) {
-        Some(i) if i < top.len() => top[i].model_and_score(),
-        _ => best?,
-    };
+    let chosen = selected(consensus, &top).or(best)?;
     let finish = Finish {
         local_optimization: options.local_optimization,
         threshold_sq,
         iterations,
     };
     Some(finish.outcome(estimator, consensus, chosen, top, &mut residuals))
+}
+
+/// The hypothesis of `top` that `consensus.select` picks, when it picks a valid one (the caller
+/// falls back to its own best otherwise).
+fn selected<M: Clone, C: Consensus<M>>(
+    consensus: &mut C,
+    top: &[Hypothesis<M>],
+) -> Option<(M, Score)> {
+    let i = consensus.select(top)?;
+    top.get(i).map(Hypothesis::model_and_score)
 }
 
 impl<M: Clone> Hypothesis<M> {
@@ -493,11 +500,10 @@ where
     E: Estimator,
     C: Consensus<E::Model>,
 {
-    let first = top.first()?;
-    let chosen = match consensus.select(&top) {
-        Some(i) if i < top.len() => top[i].model_and_score(),
-        _ => first.model_and_score(),
-    };
+    if top.is_empty() {
+        return None;
+    }
+    let chosen = selected(consensus, &top).unwrap_or_else(|| top[0].model_and_score());
     let mut residuals = vec![0.0f64; estimator.num_data()];
     let finish = Finish {
         local_optimization,
