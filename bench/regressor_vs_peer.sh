@@ -6,6 +6,8 @@
 # stretch of the comma2k19 drive, rendered by training/regressor/data.py; never trained on).
 # usage: bench/regressor_vs_peer.sh [SYNTH_SEQ_DIR...]
 #        (default: training/runs/regressor-data/seq/1[1-5], the validation segments)
+# RANSAC=0 leaves out the dashpose ransac rows (the regressor against the peer only, ~3x faster);
+# DASHPOSE_REGRESSOR_MODEL=path runs another regressor export.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source bench/common.sh
@@ -16,16 +18,21 @@ echo "| --- | --- | --- | --- | --- | --- | --- | --- |"
 for seq in "${seqs[@]}"; do
   tag=$(echo "$seq" | tr '/' '_')
   target/release/dashpose eval --sequence "$seq" --mode regressor --json > "$out/regressor_$tag.json"
-  target/release/dashpose eval --sequence "$seq" --mode ransac --json > "$out/ransac_$tag.json"
+  rows=("dashpose regressor (prior alone)|$out/regressor_$tag.json")
+  if [ "${RANSAC:-1}" != 0 ]; then
+    target/release/dashpose eval --sequence "$seq" --mode ransac --json > "$out/ransac_$tag.json"
+    rows+=("dashpose ransac (sift)|$out/ransac_$tag.json")
+  fi
   $py ../shared/bench/peer_relpose.py "$seq" --methods sift+opencv_MAGSAC,sift+poselib > "$out/peer_$tag.json"
-  $py - "$seq" "$out/regressor_$tag.json" "$out/ransac_$tag.json" "$out/peer_$tag.json" <<'PY'
+  $py - "$seq" "$out/peer_$tag.json" "${rows[@]}" <<'PY'
 import json, sys
 import numpy as np
-seq, reg, ran, peer = sys.argv[1:]
+seq, peer, *rows = sys.argv[1:]
 name = seq.rstrip("/").split("/")[-1]
 def fmt(v, digits=3):
     return "-" if v is None else f"{v:.{digits}f}"
-for label, path in (("dashpose regressor (prior alone)", reg), ("dashpose ransac (sift)", ran)):
+for row in rows:
+    label, path = row.split("|")
     o = json.load(open(path))
     print(f"| {name} | {label} | {o['auc5']:.4f} | {o['auc10']:.4f} | {o['auc20']:.4f} | {fmt(o['median_err_deg'])} "
           f"| {fmt(o['median_rot_err_deg'])} / {fmt(o['median_trans_err_deg'])} | {o['ms_per_pair'].get('total', float('nan')):.1f} |")

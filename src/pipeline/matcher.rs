@@ -8,6 +8,14 @@
 //! `Eᵀ x̂_b` for B's, `E = [t]ₓ R`, in K-normalised coordinates scaled to unit length — or zero
 //! lines without a prior (the network then adds exactly nothing: paper ablation 1).
 //!
+//! Pruning (LightGlue's idea, with a fixed key): the attention costs N x M per block, and at ~1024
+//! SIFT keypoints per frame most have no partner, so the network attends over only the
+//! [`ATTENDED_KEYPOINTS`] keypoints of each frame whose best descriptor dot product with the
+//! other frame is highest; the rest stay unmatched. K was chosen on the held-out validation
+//! pairs of the matcher's training (`training/matcher/prune_eval.py`, see models/matcher.md):
+//! at 512 recall is 0.333 / 0.379 (no prior / prior) against 0.320 / 0.369 with all 1024 (the
+//! network was trained on 320 per frame), epipolar precision 0.801 / 0.824 against 0.790 / 0.829.
+//!
 //! Why Sinkhorn runs here: ONNX Runtime's decomposed logsumexp cost ~48 ms per iteration at
 //! 1024 x 1024 keypoints on the loaded 2-core machine; matrix scaling on `exp(scores)` is two
 //! mat-vecs per iteration. Rows are shifted by their maximum before `exp` (Sinkhorn's plan is
@@ -19,7 +27,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Matrix3, Point2, Vector3};
 
 use super::features::Features;
-use super::matching::Match;
+use super::matching::{best_similarities, Match};
 use super::onnx::{repo_root, OnnxModel, OutputTensor};
 use super::PipelineError;
 use crate::geometry::{Intrinsics, RelativePose};
@@ -35,6 +43,8 @@ pub const MATCH_THRESHOLD: f32 = 0.2;
 /// Keypoints per frame the matcher was trained and sized for (the pipeline extracts this many
 /// when the learned matcher runs).
 pub const MATCHER_KEYPOINTS: usize = 1024;
+/// Keypoints per frame the attention runs over (see the module note on pruning).
+pub const ATTENDED_KEYPOINTS: usize = 512;
 /// Descriptor width the network takes (SIFT and the learned extractor both give 128).
 pub const DESCRIPTOR_DIM: usize = 128;
 /// Fewest keypoints per frame worth running the network on.
@@ -48,17 +58,38 @@ pub fn default_model_path() -> PathBuf {
     }
 }
 
-/// One frame's network inputs, reused across pairs.
+/// One frame's network inputs for its attended keypoints, reused across pairs.
 #[derive(Default)]
 struct FrameInputs {
+    /// Indices of the attended keypoints in the frame, ascending.
+    keep: Vec<u32>,
     kpts: Vec<f32>,
     scores: Vec<f32>,
+    desc: Vec<f32>,
     lines: Vec<f32>,
 }
 
 impl FrameInputs {
-    /// `lines_through`: the matrix taking this frame's normalised keypoints to lines in the
-    /// other frame (`E` for A, `Eᵀ` for B); `None` = no prior.
+    /// Keeps the `limit` keypoints with the highest `best` (all when there are no more), in
+    /// their original order.
+    fn choose(&mut self, best: &[f32], limit: usize) {
+        self.keep.clear();
+        self.keep.extend(0..best.len() as u32);
+        if best.len() > limit {
+            let higher = |x: &u32, y: &u32| best[*y as usize].total_cmp(&best[*x as usize]);
+            self.keep.select_nth_unstable_by(limit, higher);
+            self.keep.truncate(limit);
+            self.keep.sort_unstable();
+        }
+    }
+
+    fn len(&self) -> usize {
+        self.keep.len()
+    }
+
+    /// Inputs of the kept keypoints. Scores are divided by the whole frame's maximum, as in
+    /// training. `lines_through`: the matrix taking this frame's normalised keypoints to lines
+    /// in the other frame (`E` for A, `Eᵀ` for B); `None` = no prior.
     fn fill(&mut self, f: &Features, k: &Intrinsics, lines_through: Option<&Matrix3<f64>>) {
         let max_score = f
             .keypoints
@@ -68,11 +99,14 @@ impl FrameInputs {
             .max(1e-12);
         self.kpts.clear();
         self.scores.clear();
+        self.desc.clear();
         self.lines.clear();
-        for p in &f.keypoints {
+        for &i in &self.keep {
+            let p = &f.keypoints[i as usize];
             let x = k.normalized_from_pixel(&Point2::new(p.x as f64, p.y as f64));
             self.kpts.extend([x.x as f32, x.y as f32]);
             self.scores.push(p.score / max_score);
+            self.desc.extend_from_slice(f.descriptor(i as usize));
             let line = lines_through.map_or(Vector3::zeros(), |m| unit_or_zero(m * x));
             self.lines
                 .extend([line.x as f32, line.y as f32, line.z as f32]);
@@ -184,8 +218,13 @@ impl Sinkhorn {
 /// The learned matcher; owns its ONNX session (one per compute thread).
 pub struct LearnedMatcher {
     model: OnnxModel,
+    attended: usize,
     a: FrameInputs,
     b: FrameInputs,
+    /// Pruning scratch: similarity block and each keypoint's best dot product.
+    sims: Vec<f32>,
+    best_a: Vec<f32>,
+    best_b: Vec<f32>,
     outputs: [OutputTensor; 2],
     sinkhorn: Sinkhorn,
     found: Vec<(u32, u32, f32)>,
@@ -200,12 +239,23 @@ impl LearnedMatcher {
     pub fn from_model(path: &Path) -> Result<Self, PipelineError> {
         Ok(Self {
             model: OnnxModel::open(path)?,
+            attended: ATTENDED_KEYPOINTS,
             a: FrameInputs::default(),
             b: FrameInputs::default(),
+            sims: Vec::new(),
+            best_a: Vec::new(),
+            best_b: Vec::new(),
             outputs: Default::default(),
             sinkhorn: Sinkhorn::default(),
             found: Vec::new(),
         })
+    }
+
+    /// Attend over at most `k` keypoints per frame instead of [`ATTENDED_KEYPOINTS`]
+    /// (`usize::MAX`: all of them, the network unpruned; the benches compare both).
+    pub fn with_attended(mut self, k: usize) -> Self {
+        self.attended = k.max(MIN_KEYPOINTS);
+        self
     }
 
     /// Matches of A against B, best assignment probability in `confidence`; `prior` (`T_b_a`)
@@ -230,18 +280,22 @@ impl LearnedMatcher {
         if n < MIN_KEYPOINTS || m < MIN_KEYPOINTS {
             return Ok(Vec::new());
         }
+        best_similarities(a, b, &mut self.sims, &mut self.best_a, &mut self.best_b);
+        self.a.choose(&self.best_a, self.attended);
+        self.b.choose(&self.best_b, self.attended);
         let e = prior.map(|p| p.essential());
         self.a.fill(a, k_a, e.as_ref());
         self.b.fill(b, k_b, e.map(|e| e.transpose()).as_ref());
+        let (n, m) = (self.a.len(), self.b.len());
         let (sa, sb) = ([1, n, 2], [1, m, 2]);
         let inputs: [(&[usize], &[f32]); 8] = [
             (&sa, &self.a.kpts),
             (&[1, n], &self.a.scores),
-            (&[1, n, DESCRIPTOR_DIM], &a.descriptors),
+            (&[1, n, DESCRIPTOR_DIM], &self.a.desc),
             (&[1, n, 3], &self.a.lines),
             (&sb, &self.b.kpts),
             (&[1, m], &self.b.scores),
-            (&[1, m, DESCRIPTOR_DIM], &b.descriptors),
+            (&[1, m, DESCRIPTOR_DIM], &self.b.desc),
             (&[1, m, 3], &self.b.lines),
         ];
         self.model
@@ -260,11 +314,17 @@ impl LearnedMatcher {
         Ok(self
             .found
             .iter()
-            .map(|&(i, j, p)| Match {
-                a: i,
-                b: j,
-                distance: descriptor_distance(a.descriptor(i as usize), b.descriptor(j as usize)),
-                confidence: p.min(1.0),
+            .map(|&(i, j, p)| {
+                let (i, j) = (self.a.keep[i as usize], self.b.keep[j as usize]);
+                Match {
+                    a: i,
+                    b: j,
+                    distance: descriptor_distance(
+                        a.descriptor(i as usize),
+                        b.descriptor(j as usize),
+                    ),
+                    confidence: p.min(1.0),
+                }
             })
             .collect())
     }
@@ -385,6 +445,15 @@ mod tests {
         let pairs: Vec<(u32, u32)> = out.iter().map(|&(i, j, _)| (i, j)).collect();
         assert_eq!(pairs, vec![(0, 0), (1, 1), (2, 2)]);
         assert!(out.iter().all(|&(_, _, p)| p > 0.5 && p <= 1.0 + 1e-4));
+    }
+
+    #[test]
+    fn pruning_keeps_the_most_similar_in_their_order() {
+        let mut f = FrameInputs::default();
+        f.choose(&[0.1, 0.9, 0.5, 0.7, 0.2], 3);
+        assert_eq!(f.keep, vec![1, 2, 3]);
+        f.choose(&[0.3, 0.1], 3);
+        assert_eq!(f.keep, vec![0, 1], "fewer than the limit: all kept");
     }
 
     #[test]

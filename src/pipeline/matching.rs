@@ -220,6 +220,37 @@ fn match_gated<G: Gate>(
         .collect()
 }
 
+/// Each keypoint's highest descriptor dot product with any keypoint of the other frame:
+/// `best_a[i] = maxⱼ aᵢ·bⱼ`, `best_b[j] = maxᵢ aᵢ·bⱼ` (the learned matcher's pruning key). The
+/// buffers are reused: `sims` is scratch of at most `BLOCK_ROWS x n_b` floats. Descriptor
+/// dimensions must agree (else both outputs are left empty).
+pub fn best_similarities(
+    a: &Features,
+    b: &Features,
+    sims: &mut Vec<f32>,
+    best_a: &mut Vec<f32>,
+    best_b: &mut Vec<f32>,
+) {
+    let (n_a, n_b, d) = (a.len(), b.len(), a.descriptor_dim);
+    best_a.clear();
+    best_b.clear();
+    if n_a == 0 || n_b == 0 || d == 0 || d != b.descriptor_dim {
+        return;
+    }
+    best_a.resize(n_a, f32::NEG_INFINITY);
+    best_b.resize(n_b, f32::NEG_INFINITY);
+    sims.resize(BLOCK_ROWS.min(n_a) * n_b, 0.0);
+    for start in (0..n_a).step_by(BLOCK_ROWS) {
+        let rows = BLOCK_ROWS.min(n_a - start);
+        let block = &a.descriptors[start * d..(start + rows) * d];
+        similarity_block(block, rows, &b.descriptors, n_b, d, &mut sims[..rows * n_b]);
+        for (r, row) in sims[..rows * n_b].chunks_exact(n_b).enumerate() {
+            best_a[start + r] = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            best_b.iter_mut().zip(row).for_each(|(c, &s)| *c = c.max(s));
+        }
+    }
+}
+
 /// `out (rows x n_b) = block (rows x d) · b (n_b x d)ᵀ`, all row-major.
 fn similarity_block(block: &[f32], rows: usize, b: &[f32], n_b: usize, d: usize, out: &mut [f32]) {
     assert!(block.len() == rows * d && b.len() == n_b * d && out.len() == rows * n_b);
@@ -273,6 +304,21 @@ mod tests {
 
     fn unit(deg: f32) -> [f32; 2] {
         [deg.to_radians().cos(), deg.to_radians().sin()]
+    }
+
+    #[test]
+    fn best_similarities_are_the_row_and_column_maxima() {
+        let a = features(&[unit(0.0), unit(90.0), unit(45.0)]);
+        let b = features(&[unit(10.0), unit(180.0)]);
+        let (mut sims, mut best_a, mut best_b) = (Vec::new(), Vec::new(), Vec::new());
+        best_similarities(&a, &b, &mut sims, &mut best_a, &mut best_b);
+        let cos = |deg: f32| deg.to_radians().cos();
+        let want_a = [cos(10.0), cos(80.0), cos(35.0)];
+        let want_b = [cos(10.0), cos(90.0)];
+        for (got, want) in best_a.iter().zip(want_a).chain(best_b.iter().zip(want_b)) {
+            assert!((got - want).abs() < 1e-6, "{got} vs {want}");
+        }
+        assert_eq!((best_a.len(), best_b.len()), (3, 2));
     }
 
     #[test]

@@ -86,6 +86,16 @@ def sample_batch(rng, groups, n):
     return corr, q, t
 
 
+def train_mode(net):
+    """Training mode, except BatchNorm layers when the net is marked `frozen_bn` (they keep the
+    precise statistics and normalise exactly as at inference)."""
+    net.train()
+    if getattr(net, "frozen_bn", False):
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.eval()
+
+
 def predict(net, groups, batch=256):
     """(q, t, q_gt, t_gt, degraded) over every pair of the groups, in eval mode."""
     net.eval()
@@ -96,8 +106,17 @@ def predict(net, groups, batch=256):
                 q, t = net(g["corr"][s:s + batch].float())
                 out.append((q.numpy(), t.numpy(), g["quat"][s:s + batch].numpy(),
                             g["trans"][s:s + batch].numpy(), g["degraded"][s:s + batch]))
-    net.train()
+    train_mode(net)
     return [np.concatenate([o[i] for o in out]) for i in range(5)]
+
+
+def val_subset(groups, stride):
+    """A seeded random 1/stride of the pairs (a plain stride would keep only clean pairs: the
+    pairs are stored clean, clean, degraded, degraded)."""
+    keep = [np.sort(np.random.default_rng(7).permutation(len(g["quat"]))[: len(g["quat"]) // stride])
+            for g in groups]
+    return [{k: (v[torch.from_numpy(i)] if torch.is_tensor(v) else v[i]) if k != "size" else v
+             for k, v in g.items()} for g, i in zip(groups, keep)]
 
 
 def summarize(q, t, qg, tg, mask=None):
@@ -130,6 +149,11 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--lr", type=float, default=LR_START, help="start of the cosine decay to 1e-5")
+    ap.add_argument("--init", help="start from this checkpoint's weights (step 0, fresh optimiser)")
+    ap.add_argument("--freeze-bn", action="store_true",
+                    help="recompute BatchNorm statistics over the training mix (precise_bn) and keep "
+                         "them fixed: every batch holds one camera preset, so batch statistics in "
+                         "training differ from the running ones used at inference")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
@@ -137,19 +161,23 @@ def main():
     os.makedirs(a.run_dir, exist_ok=True)
     train = load_split(a.data, "train")
     val = load_split(a.data, "val")
-    # A seeded random 1/stride of the pairs (a plain stride would keep only clean pairs: the
-    # pairs are stored clean, clean, degraded, degraded).
-    keep = [np.sort(np.random.default_rng(7).permutation(len(g["quat"]))[: len(g["quat"]) // a.val_stride])
-            for g in val]
-    val = [{k: (v[torch.from_numpy(i)] if torch.is_tensor(v) else v[i]) if k != "size" else v
-            for k, v in g.items()} for g, i in zip(val, keep)]
+    val = val_subset(val, a.val_stride)
     print("train", [(g["size"], len(g["quat"])) for g in train], "val",
           [(g["size"], len(g["quat"])) for g in val], flush=True)
     net = Regressor(a.width)
     params = sum(p.numel() for p in net.parameters())
     macs = conv_macs(net, 24, 80)
     print(f"width {a.width}: {params} parameters, {2 * macs / 1e9:.3f} GFLOPs at 24x80", flush=True)
-    net.train()
+    if a.init:
+        net.load_state_dict(torch.load(a.init)["net"])
+    if a.freeze_bn:
+        from .precise_bn import recalibrate
+
+        recalibrate(net, train)
+        net.frozen_bn = True
+        v = validate(net, val)
+        print(json.dumps({"step": 0, "init": a.init, "precise_bn": True, "val": v}), flush=True)
+    train_mode(net)
     opt = torch.optim.Adam(net.parameters(), lr=LR_START)
     step, best = 0, math.inf
     log = open(os.path.join(a.run_dir, "log.jsonl"), "a")
@@ -181,7 +209,7 @@ def main():
             log.flush()
             print(json.dumps(rec), flush=True)
             ck = {"net": net.state_dict(), "opt": opt.state_dict(), "step": step, "best": best,
-                  "width": a.width}
+                  "width": a.width, "init": a.init, "freeze_bn": a.freeze_bn}
             score = sum(x.get("median_err_deg", 0.0) for x in v.values())
             if score < best:
                 best = ck["best"] = score
