@@ -3,7 +3,7 @@
 //! trained on) the epipolar encoding must make its matches more precise and its poses better than
 //! the same network without a prior, and the full pipeline (plus the scorer) must find most poses;
 //! a missing model is one clear error naming the file, and epi-ransac without the learned matcher
-//! is refused.
+//! is refused; pruning to the attended keypoints maps every match back into the full frames.
 
 use std::process::Command;
 
@@ -121,4 +121,98 @@ fn epi_ransac_needs_the_learned_matcher() {
     assert_eq!(o.status.code(), Some(2));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("--matcher learned"), "{err}");
+}
+
+/// Frames of 700 keypoints, more than the network attends over: 300 of A's keypoints (every
+/// other index from 100 on) have an exact partner in B (same descriptor, shifted 4 px), the
+/// others random descriptors. Pruning must keep the partnered ones (their best dot product is 1)
+/// and every match must come back indexed into the full frames.
+#[test]
+fn pruned_matching_maps_matches_back_to_the_full_frames() {
+    use dashpose::geometry::Intrinsics;
+    use dashpose::pipeline::features::{Features, Keypoint};
+    use dashpose::pipeline::matcher::{LearnedMatcher, ATTENDED_KEYPOINTS, DESCRIPTOR_DIM};
+    use rand::{Rng, SeedableRng};
+
+    if !model_available() {
+        return;
+    }
+    let (n, partnered) = (700usize, 300usize);
+    assert!(n > ATTENDED_KEYPOINTS && partnered < ATTENDED_KEYPOINTS);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let mut unit = |rng: &mut rand_chacha::ChaCha8Rng| {
+        let v: Vec<f32> = (0..DESCRIPTOR_DIM)
+            .map(|_| rng.gen_range(-1.0..1.0))
+            .collect();
+        let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+        v.into_iter().map(|x| x / norm).collect::<Vec<f32>>()
+    };
+    let keypoint = |x: f32, y: f32| Keypoint {
+        x,
+        y,
+        score: 1.0,
+        scale: 2.0,
+        angle: 0.0,
+    };
+    let frame = |keypoints: Vec<Keypoint>, descriptors: Vec<f32>| Features {
+        width: 1241,
+        height: 376,
+        keypoints,
+        descriptor_dim: DESCRIPTOR_DIM,
+        descriptors,
+        prior_map: None,
+    };
+    // A's keypoint 100 + 2k is B's keypoint n - 1 - k: partners sit at the far end of B.
+    let partner_of = |i: usize| {
+        (i >= 100 && (i - 100) % 2 == 0 && (i - 100) / 2 < partnered).then(|| n - 1 - (i - 100) / 2)
+    };
+    let (mut kp_a, mut desc_a) = (Vec::new(), Vec::new());
+    let mut kp_b = vec![keypoint(0.0, 0.0); n];
+    let mut desc_b = vec![Vec::new(); n];
+    for i in 0..n {
+        let (x, y) = (rng.gen_range(10.0..1230.0), rng.gen_range(10.0..366.0));
+        let d = unit(&mut rng);
+        kp_a.push(keypoint(x, y));
+        if let Some(j) = partner_of(i) {
+            kp_b[j] = keypoint(x + 4.0, y);
+            desc_b[j] = d.clone();
+        }
+        desc_a.extend(d);
+    }
+    for j in 0..n {
+        if desc_b[j].is_empty() {
+            kp_b[j] = keypoint(rng.gen_range(10.0..1230.0), rng.gen_range(10.0..366.0));
+            desc_b[j] = unit(&mut rng);
+        }
+    }
+    let a = frame(kp_a, desc_a);
+    let b = frame(kp_b, desc_b.concat());
+    let k = Intrinsics::new(718.856, 718.856, 607.1928, 185.2157);
+    let matches = LearnedMatcher::new()
+        .expect("matcher")
+        .match_pair(&a, &b, &k, &k, None)
+        .expect("match");
+    let correct = matches
+        .iter()
+        .filter(|m| partner_of(m.a as usize) == Some(m.b as usize))
+        .count();
+    assert!(
+        correct >= 200,
+        "{correct} of {} matches correct",
+        matches.len()
+    );
+    assert!(
+        correct * 100 >= matches.len() * 95,
+        "{correct} of {} matches correct",
+        matches.len()
+    );
+    let beyond = |index: fn(&dashpose::pipeline::Match) -> u32| {
+        matches
+            .iter()
+            .any(|m| index(m) as usize >= ATTENDED_KEYPOINTS)
+    };
+    assert!(
+        beyond(|m| m.a) && beyond(|m| m.b),
+        "no match beyond the first {ATTENDED_KEYPOINTS} keypoints of a frame: indices were not mapped back"
+    );
 }
