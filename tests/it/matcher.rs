@@ -140,7 +140,7 @@ fn pruned_matching_maps_matches_back_to_the_full_frames() {
     let (n, partnered) = (700usize, 300usize);
     assert!(n > ATTENDED_KEYPOINTS && partnered < ATTENDED_KEYPOINTS);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-    let mut unit = |rng: &mut rand_chacha::ChaCha8Rng| {
+    let unit = |rng: &mut rand_chacha::ChaCha8Rng| {
         let v: Vec<f32> = (0..DESCRIPTOR_DIM)
             .map(|_| rng.gen_range(-1.0..1.0))
             .collect();
