@@ -70,12 +70,13 @@ struct FrameInputs {
 }
 
 impl FrameInputs {
-    /// Keeps the `limit` keypoints with the highest `best` (all when there are no more), in
-    /// their original order.
-    fn choose(&mut self, best: &[f32], limit: usize) {
+    /// Keeps, of the frame's `n` keypoints, the `limit` with the highest `best` (all when there
+    /// are no more; `best` is then not read), in their original order.
+    fn choose(&mut self, n: usize, best: &[f32], limit: usize) {
         self.keep.clear();
-        self.keep.extend(0..best.len() as u32);
-        if best.len() > limit {
+        self.keep.extend(0..n as u32);
+        if n > limit {
+            assert_eq!(best.len(), n, "one best dot product per keypoint");
             let higher = |x: &u32, y: &u32| best[*y as usize].total_cmp(&best[*x as usize]);
             self.keep.select_nth_unstable_by(limit, higher);
             self.keep.truncate(limit);
@@ -280,9 +281,12 @@ impl LearnedMatcher {
         if n < MIN_KEYPOINTS || m < MIN_KEYPOINTS {
             return Ok(Vec::new());
         }
-        best_similarities(a, b, &mut self.sims, &mut self.best_a, &mut self.best_b);
-        self.a.choose(&self.best_a, self.attended);
-        self.b.choose(&self.best_b, self.attended);
+        // The dot products are only needed when a frame has more keypoints than are attended.
+        if n > self.attended || m > self.attended {
+            best_similarities(a, b, &mut self.sims, &mut self.best_a, &mut self.best_b);
+        }
+        self.a.choose(n, &self.best_a, self.attended);
+        self.b.choose(m, &self.best_b, self.attended);
         let e = prior.map(|p| p.essential());
         self.a.fill(a, k_a, e.as_ref());
         self.b.fill(b, k_b, e.map(|e| e.transpose()).as_ref());
@@ -450,9 +454,9 @@ mod tests {
     #[test]
     fn pruning_keeps_the_most_similar_in_their_order() {
         let mut f = FrameInputs::default();
-        f.choose(&[0.1, 0.9, 0.5, 0.7, 0.2], 3);
+        f.choose(5, &[0.1, 0.9, 0.5, 0.7, 0.2], 3);
         assert_eq!(f.keep, vec![1, 2, 3]);
-        f.choose(&[0.3, 0.1], 3);
+        f.choose(2, &[], 3);
         assert_eq!(f.keep, vec![0, 1], "fewer than the limit: all kept");
     }
 

@@ -172,33 +172,26 @@ fn match_gated<G: Gate>(
     }
     let mut best_b = vec![(u32::MAX, f32::NEG_INFINITY, f32::NEG_INFINITY); n_a];
     let mut best_a_for_b = vec![(u32::MAX, f32::NEG_INFINITY); n_b];
-    let mut sims = vec![0f32; BLOCK_ROWS.min(n_a) * n_b];
-    for start in (0..n_a).step_by(BLOCK_ROWS) {
-        let rows = BLOCK_ROWS.min(n_a - start);
-        let block = &a.descriptors[start * d..(start + rows) * d];
-        similarity_block(block, rows, &b.descriptors, n_b, d, &mut sims[..rows * n_b]);
-        for r in 0..rows {
-            let row = &sims[r * n_b..(r + 1) * n_b];
-            let (mut i1, mut s1, mut s2) = (0usize, f32::NEG_INFINITY, f32::NEG_INFINITY);
-            for (j, &s) in row.iter().enumerate() {
-                if !gate.allows(start + r, j) {
-                    continue;
-                }
-                if s > s1 {
-                    s2 = s1;
-                    s1 = s;
-                    i1 = j;
-                } else if s > s2 {
-                    s2 = s;
-                }
-                let col = &mut best_a_for_b[j];
-                if s > col.1 {
-                    *col = ((start + r) as u32, s);
-                }
+    for_each_similarity_row(a, b, &mut Vec::new(), |i, row| {
+        let (mut i1, mut s1, mut s2) = (0usize, f32::NEG_INFINITY, f32::NEG_INFINITY);
+        for (j, &s) in row.iter().enumerate() {
+            if !gate.allows(i, j) {
+                continue;
             }
-            best_b[start + r] = (i1 as u32, s1, s2);
+            if s > s1 {
+                s2 = s1;
+                s1 = s;
+                i1 = j;
+            } else if s > s2 {
+                s2 = s;
+            }
+            let col = &mut best_a_for_b[j];
+            if s > col.1 {
+                *col = (i as u32, s);
+            }
         }
-    }
+        best_b[i] = (i1 as u32, s1, s2);
+    });
     let distance = |s: f32| (2.0 - 2.0 * s).max(0.0).sqrt();
     best_b
         .iter()
@@ -239,14 +232,30 @@ pub fn best_similarities(
     }
     best_a.resize(n_a, f32::NEG_INFINITY);
     best_b.resize(n_b, f32::NEG_INFINITY);
+    for_each_similarity_row(a, b, sims, |i, row| {
+        best_a[i] = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        best_b.iter_mut().zip(row).for_each(|(c, &s)| *c = c.max(s));
+    });
+}
+
+/// Calls `visit(i, row)` for every keypoint i of A, in order, with `row` = its descriptor dot
+/// products with every keypoint of B; the products are computed [`BLOCK_ROWS`] rows of A at a
+/// time into `sims` (grown once, reused). The caller checks that both frames have keypoints
+/// and the same descriptor dimension.
+fn for_each_similarity_row(
+    a: &Features,
+    b: &Features,
+    sims: &mut Vec<f32>,
+    mut visit: impl FnMut(usize, &[f32]),
+) {
+    let (n_a, n_b, d) = (a.len(), b.len(), a.descriptor_dim);
     sims.resize(BLOCK_ROWS.min(n_a) * n_b, 0.0);
     for start in (0..n_a).step_by(BLOCK_ROWS) {
         let rows = BLOCK_ROWS.min(n_a - start);
         let block = &a.descriptors[start * d..(start + rows) * d];
         similarity_block(block, rows, &b.descriptors, n_b, d, &mut sims[..rows * n_b]);
         for (r, row) in sims[..rows * n_b].chunks_exact(n_b).enumerate() {
-            best_a[start + r] = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            best_b.iter_mut().zip(row).for_each(|(c, &s)| *c = c.max(s));
+            visit(start + r, row);
         }
     }
 }
