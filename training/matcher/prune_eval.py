@@ -16,38 +16,8 @@ import numpy as np
 import torch
 
 from .data import load_split
-from .model import Matcher, extract_matches
-from .train import VAL_PAIRS, epipolar_error_px, pair_sample, random_pair
-
-
-def keep_most_similar(desc_a, desc_b, k):
-    """Indices (sorted) of the k keypoints of each frame with the highest best cosine to the other."""
-    cos = desc_a @ desc_b.T
-    best_a, best_b = cos.max(1), cos.max(0)
-    ka, kb = min(k, len(best_a)), min(k, len(best_b))
-    return np.sort(np.argsort(-best_a)[:ka]), np.sort(np.argsort(-best_b)[:kb])
-
-
-@torch.no_grad()
-def evaluate(net, val_pairs, keep, prior):
-    correct = found = gt_total = epi_ok = 0
-    for seq, a, b, seed in val_pairs:
-        rng = np.random.default_rng(seed)
-        x, y, (R, t, xa, xb) = pair_sample(rng, seq, a, b, None, prior)
-        ia, ib = (np.arange(len(xa)), np.arange(len(xb))) if keep is None else keep_most_similar(x[2], x[6], keep)
-        sub = [v[ia] for v in x[:4]] + [v[ib] for v in x[4:]]
-        m0, _ = extract_matches(net(*[torch.from_numpy(np.ascontiguousarray(v))[None] for v in sub]))
-        m0 = m0[0].numpy()
-        sel = np.nonzero(m0 >= 0)[0]
-        pa, pb = ia[sel], ib[m0[sel]]
-        gt = {(int(i), int(j)) for i, j in y[0]}
-        correct += sum((int(i), int(j)) in gt for i, j in zip(pa, pb))
-        found += len(pa)
-        gt_total += len(gt)
-        if len(pa):
-            epi_ok += int((epipolar_error_px(R, t, seq.K, xa[pa], xb[pb]) < 3.0).sum())
-    return {"precision": correct / max(found, 1), "epipolar_precision": epi_ok / max(found, 1),
-            "recall": correct / max(gt_total, 1), "matches_per_pair": found / len(val_pairs)}
+from .model import Matcher
+from .train import VAL_PAIRS, match_quality, random_pair
 
 
 def main():
@@ -68,7 +38,7 @@ def main():
     for keep in [None] + a.keep:
         rec = {"keep": keep or "all"}
         for prior in (False, True):
-            rec["prior" if prior else "no_prior"] = evaluate(net, val_pairs, keep, prior)
+            rec["prior" if prior else "no_prior"] = match_quality(net, val_pairs, prior, keep)
         print(json.dumps(rec), flush=True)
 
 

@@ -175,35 +175,56 @@ def epipolar_error_px(R, t, K, xa, xb):
     return 0.5 * (num / np.linalg.norm(lb[:, :2], axis=1) + num / np.linalg.norm(la[:, :2], axis=1))
 
 
+def keep_most_similar(desc_a, desc_b, k):
+    """Indices (sorted) of the k keypoints of each frame with the highest best dot product with
+    the other frame: the Rust matcher's pruning (`ATTENDED_KEYPOINTS`)."""
+    cos = desc_a @ desc_b.T
+    best_a, best_b = cos.max(1), cos.max(0)
+    ka, kb = min(k, len(best_a)), min(k, len(best_b))
+    return np.sort(np.argsort(-best_a)[:ka]), np.sort(np.argsort(-best_b)[:kb])
+
+
 @torch.no_grad()
+def match_quality(net, val_pairs, prior: bool, keep=None):
+    """Precision against the GT labels and the GT epipolar geometry (< 3 px), recall over every GT
+    match of the full pair, and matches per pair, on all keypoints of the validation pairs. With
+    `keep`, only each frame's `keep` keypoints of `keep_most_similar` are matched, and the loss
+    (whose labels are the full pair's) is left out."""
+    losses, correct, gt_total, found, epi_ok = [], 0, 0, 0, 0
+    for seq, a, b, seed in val_pairs:
+        rng = np.random.default_rng(seed)
+        x, y, (R, t, xa, xb) = pair_sample(rng, seq, a, b, None, prior)
+        if keep is None:
+            ia, ib = np.arange(len(xa)), np.arange(len(xb))
+        else:
+            ia, ib = keep_most_similar(x[2], x[6], keep)
+        sub = [v[ia] for v in x[:4]] + [v[ib] for v in x[4:]]
+        la = net(*[torch.from_numpy(np.ascontiguousarray(v))[None] for v in sub])
+        if keep is None:
+            losses.append(float(nll(la, [y])))
+        m0 = extract_matches(la)[0][0].numpy()
+        sel = np.nonzero(m0 >= 0)[0]
+        pa, pb = ia[sel], ib[m0[sel]]
+        gt = {(int(i), int(j)) for i, j in y[0]}
+        correct += sum((int(i), int(j)) in gt for i, j in zip(pa, pb))
+        found += len(pa)
+        gt_total += len(gt)
+        if len(pa):
+            epi_ok += int((epipolar_error_px(R, t, seq.K, xa[pa], xb[pb]) < 3.0).sum())
+    rec = {
+        "precision": correct / max(found, 1),
+        "epipolar_precision": epi_ok / max(found, 1),
+        "recall": correct / max(gt_total, 1),
+        "matches_per_pair": found / len(val_pairs),
+    }
+    if keep is None:
+        rec["loss"] = float(np.mean(losses))
+    return rec
+
+
 def validate(net, val_pairs):
     net.eval()
-    out = {}
-    for prior in (False, True):
-        losses, correct, total, gt_total, found, epi_ok = [], 0, 0, 0, 0, 0
-        for seq, a, b, seed in val_pairs:
-            rng = np.random.default_rng(seed)
-            x, y, (R, t, xa, xb) = pair_sample(rng, seq, a, b, None, prior)
-            t_in = [torch.from_numpy(v)[None] for v in x]
-            la = net(*t_in)
-            losses.append(float(nll(la, [y])))
-            m0, _ = extract_matches(la)
-            m0 = m0[0].numpy()
-            pred = np.nonzero(m0 >= 0)[0]
-            gt = {(int(i), int(j)) for i, j in y[0]}
-            correct += sum((int(i), int(m0[i])) in gt for i in pred)
-            found += len(pred)
-            gt_total += len(gt)
-            if len(pred):
-                epi_ok += int((epipolar_error_px(R, t, seq.K, xa[pred], xb[m0[pred]]) < 3.0).sum())
-        key = "prior" if prior else "no_prior"
-        out[key] = {
-            "loss": float(np.mean(losses)),
-            "precision": correct / max(found, 1),
-            "epipolar_precision": epi_ok / max(found, 1),
-            "recall": correct / max(gt_total, 1),
-            "matches_per_pair": found / len(val_pairs),
-        }
+    out = {("prior" if prior else "no_prior"): match_quality(net, val_pairs, prior) for prior in (False, True)}
     out["loss"] = 0.5 * (out["prior"]["loss"] + out["no_prior"]["loss"])
     net.train()
     return out
