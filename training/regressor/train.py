@@ -170,19 +170,22 @@ def main():
     print(f"width {a.width}: {params} parameters, {2 * macs / 1e9:.3f} GFLOPs at 24x80", flush=True)
     if a.init:
         net.load_state_dict(torch.load(a.init)["net"])
+    last = os.path.join(a.run_dir, "last.pt")
+    resuming = a.resume and os.path.exists(last)
     if a.freeze_bn:
-        from .precise_bn import recalibrate
-
-        recalibrate(net, train)
         net.frozen_bn = True
-        v = validate(net, val)
-        print(json.dumps({"step": 0, "init": a.init, "precise_bn": True, "val": v}), flush=True)
+        # A resumed run loads its fixed statistics with the weights below.
+        if not resuming:
+            from .precise_bn import recalibrate
+
+            recalibrate(net, train)
+            v = validate(net, val)
+            print(json.dumps({"step": 0, "init": a.init, "precise_bn": True, "val": v}), flush=True)
     train_mode(net)
     opt = torch.optim.Adam(net.parameters(), lr=LR_START)
     step, best = 0, math.inf
     log = open(os.path.join(a.run_dir, "log.jsonl"), "a")
-    last = os.path.join(a.run_dir, "last.pt")
-    if a.resume and os.path.exists(last):
+    if resuming:
         ck = torch.load(last)
         net.load_state_dict(ck["net"])
         opt.load_state_dict(ck["opt"])
