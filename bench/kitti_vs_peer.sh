@@ -3,18 +3,23 @@
 # SIFT + PoseLib) on the shared KITTI 06 pairs, clean and degraded, in ONE run so the numbers are
 # comparable. Prints a markdown table; raw JSON goes to bench/out/.
 # usage: bench/kitti_vs_peer.sh [MODE] [FEATURES]      (defaults: ransac sift)
+# DASHPOSE_BIN=path runs that binary (a copy, so a rebuild during the run cannot swap it).
+# MATCHER=learned|mnn (default mnn: mutual NN + the feature stage's ratio test, the classical
+# baseline this bench measures extractors with; the learned matcher was trained on SIFT only).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 mode=${1:-ransac}
 features=${2:-sift}
 source bench/common.sh
+bin=${DASHPOSE_BIN:-target/release/dashpose}
+matcher=${MATCHER:-mnn}
 seq_clean=$shared/kitti_odom_06_f000-050
 echo "| sequence | method | AUC@5 | AUC@10 | AUC@20 | failures | median err (deg) | median ms/pair |"
 echo "| --- | --- | --- | --- | --- | --- | --- | --- |"
 for variant in clean degraded; do
   seq=$seq_clean
   [ "$variant" = degraded ] && seq=$out/kitti06_degraded
-  target/release/dashpose eval --sequence "$seq" --mode "$mode" --features "$features" --json \
+  "$bin" eval --sequence "$seq" --mode "$mode" --features "$features" --matcher "$matcher" --json \
     > "$out/dashpose_${mode}_${features}_$variant.json"
   $py ../shared/bench/peer_relpose.py "$seq" --methods sift+opencv_MAGSAC,sift+poselib \
     > "$out/peer_$variant.json"
@@ -22,7 +27,7 @@ for variant in clean degraded; do
 import json, sys
 variant, mode, features, ours, peer = sys.argv[1:]
 o = json.load(open(ours))
-print(f"| KITTI 06 {variant} | dashpose {mode} ({features}) | {o['auc5']:.4f} | {o['auc10']:.4f} | {o['auc20']:.4f} "
+print(f"| KITTI 06 {variant} | dashpose {mode} ({features}, {o['matcher']}) | {o['auc5']:.4f} | {o['auc10']:.4f} | {o['auc20']:.4f} "
       f"| {o['failures']}/{o['pairs']} | {o['median_err_deg'] if o['median_err_deg'] is None else round(o['median_err_deg'], 3)} "
       f"| {o['ms_per_pair'].get('total', float('nan')):.1f} |")
 for name, r in json.load(open(peer)).items():

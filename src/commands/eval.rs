@@ -1,5 +1,5 @@
 //! `dashpose eval --sequence DIR [--pairs FILE] [--mode MODE] [--features KIND] [--limit N]
-//! [--batch-pick learned|msac|inliers] [--json]`:
+//! [--ratio R] [--batch-pick learned|msac|inliers] [--json]`:
 //! the paper's AUC@5/10/20 table for one pipeline mode on a sequence with ground truth.
 
 use std::path::PathBuf;
@@ -49,6 +49,9 @@ pub struct Args {
     /// sized for it; 4000 for mnn).
     #[arg(long)]
     max_keypoints: Option<usize>,
+    /// Lowe's ratio of the mutual-NN matcher (accept when d1 < ratio · d2; 1 turns the test off).
+    #[arg(long, default_value_t = crate::pipeline::matching::DEFAULT_RATIO)]
+    ratio: f32,
     /// How prior-scorer picks from its top-100 batch: learned (the scorer), msac or inliers
     /// (the same batch scored classically, to isolate the network's gain).
     #[arg(long, default_value = "learned")]
@@ -70,6 +73,10 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         ..PipelineConfig::default()
     };
     config.matching.guided = args.guided;
+    if !(args.ratio > 0.0 && args.ratio <= 1.0) {
+        anyhow::bail!("--ratio must be in (0, 1], got {}", args.ratio);
+    }
+    config.matching.ratio = args.ratio;
     config.batch_pick = BatchPick::parse(&args.batch_pick).with_context(|| {
         format!(
             "unknown --batch-pick `{}` (expected one of: {})",

@@ -42,3 +42,17 @@ fn eval_names_a_missing_sequence_folder() {
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("/nonexistent/seq"), "{}", stderr(&o));
 }
+
+#[test]
+fn eval_refuses_a_ratio_outside_zero_to_one() {
+    for bad in ["0", "1.5", "NaN"] {
+        let o = dashpose(&["eval", "--sequence", ".", "--ratio", bad]);
+        assert_eq!(o.status.code(), Some(2), "--ratio {bad}");
+        let e = stderr(&o);
+        assert!(
+            e.contains("--ratio must be in (0, 1]"),
+            "--ratio {bad}: {e}"
+        );
+        assert_eq!(e.trim().lines().count(), 1, "one-line error: {e}");
+    }
+}

@@ -42,6 +42,7 @@ OCCLUDED_FRACTION = 0.10
 DEGRADE_LEVEL = 0.8
 DEGRADED_MOVERS = 4.0
 FEAT_MAGIC = (b"DPFEAT02", b"DPFEAT01")
+GAPS = np.arange(3, 14)  # training and validation pairs are (i, i +/- g) frames apart
 
 
 def dashpose_binary() -> str:
@@ -128,6 +129,52 @@ class Sequence:
     def __len__(self):
         return len(self.kp)
 
+    def random_pair(self, rng):
+        """Frames (a, b) GAPS apart, either order."""
+        g = int(rng.choice(GAPS))
+        a = int(rng.integers(0, len(self) - g))
+        return (a, a + g) if rng.random() < 0.5 else (a + g, a)
+
+    def relative_pose(self, a: int, b: int):
+        return relative_pose(self.poses[a], self.poses[b])
+
+    def project(self, a: int, b: int, xy: np.ndarray):
+        """Reprojects keypoints of frame a into frame b. Returns (xy_b, state) with state
+        1 = visible in b, 0 = no partner can exist (off-image, occluded, moving vehicle), -1 = unknown
+        (sky, depth edge)."""
+        K, Ki = self.K, np.linalg.inv(self.K)
+        z = sample_at(self.depth[a], xy)
+        R, t = relative_pose(self.poses[a], self.poses[b])
+        rays = (Ki @ np.c_[xy, np.ones(len(xy))].T).T
+        X_b = (R @ (rays * z[:, None]).T).T + t
+        zb = X_b[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            p = (K @ X_b.T).T
+            xy_b = p[:, :2] / p[:, 2:3]
+        state = np.full(len(xy), -1, np.int8)
+        known = z > 0
+        in_front = zb > 0.1
+        inside = in_front & (xy_b[:, 0] >= 0) & (xy_b[:, 0] <= self.width - 1) & (xy_b[:, 1] >= 0) & (xy_b[:, 1] <= self.height - 1)
+        z_map = sample_at(self.depth[b], np.where(inside[:, None], xy_b, -1.0))
+        agree = inside & (z_map > 0) & (np.abs(z_map - zb) < DEPTH_AGREE_FRACTION * zb)
+        occluded = inside & (z_map > 0) & (z_map < (1 - OCCLUDED_FRACTION) * zb)
+        state[known & agree] = 1
+        state[known & (~inside | occluded)] = 0
+        on_mover = sample_at(self.dynamic[a].astype(np.uint8), xy) > 0
+        state[on_mover] = 0
+        return xy_b, state
+
+    def geometric_error_px(self, a: int, b: int, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
+        """Symmetric point-to-epipolar-line distance of matches in pixels under the GT pose."""
+        R, t = self.relative_pose(a, b)
+        tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+        Ki = np.linalg.inv(self.K)
+        F = Ki.T @ tx @ R @ Ki
+        pa, pb = np.c_[xa, np.ones(len(xa))], np.c_[xb, np.ones(len(xb))]
+        lb, la = (F @ pa.T).T, (F.T @ pb.T).T
+        num = np.abs(np.sum(pb * lb, 1))
+        return 0.5 * (num / np.linalg.norm(lb[:, :2], axis=1) + num / np.linalg.norm(la[:, :2], axis=1))
+
 
 def load_split(out: str, split: str) -> list:
     seqs = []
@@ -149,39 +196,12 @@ def sample_at(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return out
 
 
-def project(seq: Sequence, a: int, b: int, xy: np.ndarray):
-    """Reprojects keypoints of frame a into frame b. Returns (xy_b, state) with state
-    1 = visible in b, 0 = no partner can exist (off-image, occluded, moving vehicle), -1 = unknown
-    (sky, depth edge)."""
-    K, Ki = seq.K, np.linalg.inv(seq.K)
-    z = sample_at(seq.depth[a], xy)
-    R, t = relative_pose(seq.poses[a], seq.poses[b])
-    rays = (Ki @ np.c_[xy, np.ones(len(xy))].T).T
-    X_b = (R @ (rays * z[:, None]).T).T + t
-    zb = X_b[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        p = (K @ X_b.T).T
-        xy_b = p[:, :2] / p[:, 2:3]
-    state = np.full(len(xy), -1, np.int8)
-    known = z > 0
-    in_front = zb > 0.1
-    inside = in_front & (xy_b[:, 0] >= 0) & (xy_b[:, 0] <= seq.width - 1) & (xy_b[:, 1] >= 0) & (xy_b[:, 1] <= seq.height - 1)
-    z_map = sample_at(seq.depth[b], np.where(inside[:, None], xy_b, -1.0))
-    agree = inside & (z_map > 0) & (np.abs(z_map - zb) < DEPTH_AGREE_FRACTION * zb)
-    occluded = inside & (z_map > 0) & (z_map < (1 - OCCLUDED_FRACTION) * zb)
-    state[known & agree] = 1
-    state[known & (~inside | occluded)] = 0
-    on_mover = sample_at(seq.dynamic[a].astype(np.uint8), xy) > 0
-    state[on_mover] = 0
-    return xy_b, state
-
-
-def ground_truth(seq: Sequence, a: int, b: int, idx_a: np.ndarray, idx_b: np.ndarray):
-    """Labels of keypoint subsets idx_a of frame a and idx_b of frame b: matches (k, 2) as
+def ground_truth(seq, a: int, b: int, idx_a: np.ndarray, idx_b: np.ndarray):
+    """Labels (`seq`: a `Sequence` or a `homography.HomographyPairs`) of keypoint subsets idx_a of frame a and idx_b of frame b: matches (k, 2) as
     positions into the subsets, and per-keypoint flags `unmatched_a`, `unmatched_b`."""
     xa, xb = seq.kp[a][idx_a, :2], seq.kp[b][idx_b, :2]
-    pa, sa = project(seq, a, b, xa)
-    pb, sb = project(seq, b, a, xb)
+    pa, sa = seq.project(a, b, xa)
+    pb, sb = seq.project(b, a, xb)
     d_ab = np.linalg.norm(pa[:, None] - xb[None], axis=2)  # (na, nb)
     d_ba = np.linalg.norm(pb[:, None] - xa[None], axis=2)  # (nb, na)
     d_ab[sa != 1] = np.inf

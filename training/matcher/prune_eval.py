@@ -12,12 +12,12 @@ held-out validation pairs of `train.py` (the val trajectories) decide K; KITTI 0
 import argparse
 import json
 
-import numpy as np
 import torch
 
 from .data import load_split
+from .homography import HomographyPairs
 from .model import Matcher
-from .train import VAL_PAIRS, match_quality, random_pair
+from .train import match_quality, validation_pairs
 
 
 def main():
@@ -32,13 +32,12 @@ def main():
     net = Matcher(**ck.get("config", {}))
     net.load_state_dict(ck["model"])
     net.eval()
-    val_seqs = load_split(a.data, "val")
-    vrng = np.random.default_rng(7)  # the same 64 pairs as train.py's validation
-    val_pairs = [random_pair(vrng, val_seqs) + (int(vrng.integers(1 << 30)),) for _ in range(VAL_PAIRS)]
+    val_pairs, homography_pairs = validation_pairs(load_split(a.data, "val"), HomographyPairs(a.data, "val"))
     for keep in [None] + a.keep:
         rec = {"keep": keep or "all"}
         for prior in (False, True):
             rec["prior" if prior else "no_prior"] = match_quality(net, val_pairs, prior, keep)
+        rec["homography"] = match_quality(net, homography_pairs, False, keep)
         print(json.dumps(rec), flush=True)
 
 

@@ -8,7 +8,8 @@ partners of A's chosen keypoints, then random others — so the share of keypoin
 partner is the full frame's, not the ~10 % two independent subsets would leave). The motion
 prior is the GT pose perturbed like the regressor's real errors (PRIOR_* below; the model card
 lists the regressor's medians), sometimes grossly wrong, and absent in NO_PRIOR_SHARE of pairs
-(zero lines): one network serves ablations 1 and 2. Loss: SuperGlue's negative log-likelihood
+(zero lines): one network serves ablations 1 and 2. HOMOGRAPHY_SHARE of the pairs come instead
+from the second source, warped real frames (homography.py), always without prior. Loss: SuperGlue's negative log-likelihood
 of the GT assignment (matches, unmatched keypoints to the dustbin). Adam, linear warm-up then
 cosine decay. Validation (fixed val-trajectory pairs, all 1024 keypoints, with and without
 prior) every --val-every steps; best.pt by validation loss.
@@ -23,11 +24,10 @@ import time
 import numpy as np
 import torch
 
-from .data import KEYPOINTS, ground_truth, load_split
+from .data import ground_truth, load_split
+from .homography import HomographyPairs
 from .model import DIM, HEADS, LAYERS, Matcher, extract_matches
-from regressor.geometry import relative_pose
 
-GAPS = np.arange(3, 14)
 BATCH = 8
 TRAIN_KEYPOINTS = 320
 NO_PRIOR_SHARE = 0.25
@@ -40,6 +40,10 @@ PRIOR_LOG_SIGMA = 0.8
 GROSS_ROT_DEG = (4.0, 15.0)
 GROSS_TRANS_DEG = (10.0, 45.0)
 VAL_PAIRS = 64
+# Share of training pairs drawn from the homography source (real frames, always without prior);
+# `--homography-share` overrides it (0: synthetic pairs only, as the first model was trained).
+HOMOGRAPHY_SHARE = 0.25
+HOMOGRAPHY_VAL_PAIRS = 32
 
 
 def rotation_about(axis, angle):
@@ -106,11 +110,11 @@ def pair_sample(rng, seq, a, b, n, prior: bool):
     else:
         idx_a, idx_b = choose_subsets(rng, na, nb, full[0], n)
     matches, un_a, un_b = ground_truth(seq, a, b, idx_a, idx_b)
-    R, t = relative_pose(seq.poses[a], seq.poses[b])
+    pose = seq.relative_pose(a, b)
     xa, xb = seq.kp[a][idx_a, :2], seq.kp[b][idx_b, :2]
     Ki = np.linalg.inv(seq.K)
-    if prior:
-        Rp, tp = perturbed_prior(rng, R, t)
+    if prior and pose is not None:
+        Rp, tp = perturbed_prior(rng, *pose)
         la, lb = epipolar_lines(Rp, tp, Ki, Ki, xa, xb)
     else:
         la, lb = np.zeros((len(xa), 3), np.float32), np.zeros((len(xb), 3), np.float32)
@@ -118,7 +122,7 @@ def pair_sample(rng, seq, a, b, n, prior: bool):
     inputs = [normalized(seq, xa), relative_scores(ka), seq.desc[a][idx_a].astype(np.float32), la,
               normalized(seq, xb), relative_scores(kb), seq.desc[b][idx_b].astype(np.float32), lb]
     labels = (matches, un_a, un_b)
-    return inputs, labels, (R, t, xa, xb)
+    return inputs, labels, (xa, xb)
 
 
 def pad(arrs, n):
@@ -132,10 +136,17 @@ def pad(arrs, n):
 
 def random_pair(rng, seqs):
     seq = seqs[rng.integers(len(seqs))]
-    g = int(rng.choice(GAPS))
-    a = int(rng.integers(0, len(seq) - g))
-    a, b = (a, a + g) if rng.random() < 0.5 else (a + g, a)
-    return seq, a, b
+    return (seq,) + seq.random_pair(rng)
+
+
+def validation_pairs(val_seqs, homography_val):
+    """The fixed validation pairs: 64 of the synthetic val trajectories (the same 64 since the
+    first model) and, apart, HOMOGRAPHY_VAL_PAIRS of the held-out real frames' warps."""
+    vrng = np.random.default_rng(7)
+    synthetic = [random_pair(vrng, val_seqs) + (int(vrng.integers(1 << 30)),) for _ in range(VAL_PAIRS)]
+    hrng = np.random.default_rng(8)
+    warped = [random_pair(hrng, [homography_val]) + (int(hrng.integers(1 << 30)),) for _ in range(HOMOGRAPHY_VAL_PAIRS)]
+    return synthetic, warped
 
 
 def nll(log_assign, labels):
@@ -153,26 +164,15 @@ def nll(log_assign, labels):
     return torch.stack(losses).mean()
 
 
-def batch(rng, seqs):
+def batch(rng, seqs, homography, homography_share):
     inputs, labels = [], []
     for _ in range(BATCH):
-        seq, a, b = random_pair(rng, seqs)
+        seq, a, b = random_pair(rng, [homography] if rng.random() < homography_share else seqs)
         x, y, _ = pair_sample(rng, seq, a, b, TRAIN_KEYPOINTS, prior=rng.random() >= NO_PRIOR_SHARE)
         inputs.append(pad(x[:4], TRAIN_KEYPOINTS) + pad(x[4:], TRAIN_KEYPOINTS))
         labels.append(y)
     tensors = [torch.from_numpy(np.stack([i[k] for i in inputs])) for k in range(8)]
     return tensors, labels
-
-
-def epipolar_error_px(R, t, K, xa, xb):
-    """Symmetric point-to-epipolar-line distance in pixels under the GT pose."""
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    Ki = np.linalg.inv(K)
-    F = Ki.T @ tx @ R @ Ki
-    pa, pb = np.c_[xa, np.ones(len(xa))], np.c_[xb, np.ones(len(xb))]
-    lb, la = (F @ pa.T).T, (F.T @ pb.T).T
-    num = np.abs(np.sum(pb * lb, 1))
-    return 0.5 * (num / np.linalg.norm(lb[:, :2], axis=1) + num / np.linalg.norm(la[:, :2], axis=1))
 
 
 def keep_most_similar(desc_a, desc_b, k):
@@ -186,14 +186,15 @@ def keep_most_similar(desc_a, desc_b, k):
 
 @torch.no_grad()
 def match_quality(net, val_pairs, prior: bool, keep=None):
-    """Precision against the GT labels and the GT epipolar geometry (< 3 px), recall over every GT
+    """Precision against the GT labels and the GT geometry (< 3 px from the epipolar line, or from
+    the homography's transfer for warped pairs: `epipolar_precision`), recall over every GT
     match of the full pair, and matches per pair, on all keypoints of the validation pairs. With
     `keep`, only each frame's `keep` keypoints of `keep_most_similar` are matched, and the loss
     (whose labels are the full pair's) is left out."""
     losses, correct, gt_total, found, epi_ok = [], 0, 0, 0, 0
     for seq, a, b, seed in val_pairs:
         rng = np.random.default_rng(seed)
-        x, y, (R, t, xa, xb) = pair_sample(rng, seq, a, b, None, prior)
+        x, y, (xa, xb) = pair_sample(rng, seq, a, b, None, prior)
         if keep is None:
             ia, ib = np.arange(len(xa)), np.arange(len(xb))
         else:
@@ -210,7 +211,7 @@ def match_quality(net, val_pairs, prior: bool, keep=None):
         found += len(pa)
         gt_total += len(gt)
         if len(pa):
-            epi_ok += int((epipolar_error_px(R, t, seq.K, xa[pa], xb[pb]) < 3.0).sum())
+            epi_ok += int((seq.geometric_error_px(a, b, xa[pa], xb[pb]) < 3.0).sum())
     rec = {
         "precision": correct / max(found, 1),
         "epipolar_precision": epi_ok / max(found, 1),
@@ -222,10 +223,13 @@ def match_quality(net, val_pairs, prior: bool, keep=None):
     return rec
 
 
-def validate(net, val_pairs):
+def validate(net, val_pairs, homography_pairs):
+    """Selection stays on the synthetic pairs' loss (camera motion, as deployed), so runs with and
+    without the homography source are chosen alike; the warped real pairs are reported beside."""
     net.eval()
     out = {("prior" if prior else "no_prior"): match_quality(net, val_pairs, prior) for prior in (False, True)}
     out["loss"] = 0.5 * (out["prior"]["loss"] + out["no_prior"]["loss"])
+    out["homography"] = match_quality(net, homography_pairs, False)
     net.train()
     return out
 
@@ -241,6 +245,9 @@ def main():
     ap.add_argument("--val-every", type=int, default=250)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--homography-share", type=float, default=HOMOGRAPHY_SHARE,
+                    help="share of training pairs from the warped real frames")
+    ap.add_argument("--init", help="start from this checkpoint's weights (a fine-tune: fresh optimiser, step 0)")
     ap.add_argument("--dim", type=int, default=DIM, help="attention width")
     ap.add_argument("--layers", type=int, default=LAYERS, help="rounds of self + cross attention")
     ap.add_argument("--heads", type=int, default=HEADS)
@@ -250,16 +257,21 @@ def main():
     os.makedirs(args.run_dir, exist_ok=True)
     train_seqs = load_split(args.data, "train")
     val_seqs = load_split(args.data, "val")
-    print(f"train: {len(train_seqs)} sequences, {sum(map(len, train_seqs))} frames; "
-          f"val: {len(val_seqs)} sequences", flush=True)
-    vrng = np.random.default_rng(7)
-    val_pairs = [random_pair(vrng, val_seqs) + (int(vrng.integers(1 << 30)),) for _ in range(VAL_PAIRS)]
+    homography_train = HomographyPairs(args.data, "train")
+    print(f"train: {len(train_seqs)} sequences, {sum(map(len, train_seqs))} frames, "
+          f"{len(homography_train.H)} warped real pairs; val: {len(val_seqs)} sequences", flush=True)
+    val_pairs, homography_val_pairs = validation_pairs(val_seqs, HomographyPairs(args.data, "val"))
     # The size travels with every checkpoint, so export and resume rebuild the same network.
     config = {"dim": args.dim, "layers": args.layers, "heads": args.heads}
     net = Matcher(**config)
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
     step, best = 0, float("inf")
     last = os.path.join(args.run_dir, "last.pt")
+    if args.init and not (args.resume and os.path.exists(last)):
+        ck = torch.load(args.init, weights_only=False)
+        if ck.get("config", config) != config:
+            raise SystemExit(f"{args.init} holds a {ck['config']} network, not {config}")
+        net.load_state_dict(ck["model"])
     if args.resume and os.path.exists(last):
         ck = torch.load(last, weights_only=False)
         if ck.get("config", config) != config:
@@ -271,14 +283,14 @@ def main():
     log = open(os.path.join(args.run_dir, "log.jsonl"), "a")
     start = time.time()
     if step == 0:
-        v = validate(net, val_pairs)
+        v = validate(net, val_pairs, homography_val_pairs)
         print(json.dumps({"step": 0, "val": v}), flush=True)
         log.write(json.dumps({"step": 0, "val": v}) + "\n")
     while step < args.steps and (time.time() - start) < args.max_minutes * 60:
         lr = args.lr * min(1.0, (step + 1) / args.warmup) * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * step / args.steps)))
         for g in opt.param_groups:
             g["lr"] = lr
-        tensors, labels = batch(rng, train_seqs)
+        tensors, labels = batch(rng, train_seqs, homography_train, args.homography_share)
         loss = nll(net(*tensors), labels)
         opt.zero_grad()
         loss.backward()
@@ -290,7 +302,7 @@ def main():
             print(json.dumps(rec), flush=True)
             log.write(json.dumps(rec) + "\n")
         if step % args.val_every == 0 or step == args.steps:
-            v = validate(net, val_pairs)
+            v = validate(net, val_pairs, homography_val_pairs)
             rec = {"step": step, "val": v}
             print(json.dumps(rec), flush=True)
             log.write(json.dumps(rec) + "\n")
@@ -302,7 +314,7 @@ def main():
             torch.save(ck, last + ".tmp")
             os.replace(last + ".tmp", last)
         log.flush()
-    v = validate(net, val_pairs)
+    v = validate(net, val_pairs, homography_val_pairs)
     ck = {"model": net.state_dict(), "opt": opt.state_dict(), "step": step, "best": min(best, v["loss"]), "config": config}
     if v["loss"] < best:
         torch.save(ck, os.path.join(args.run_dir, "best.pt"))

@@ -5,13 +5,14 @@
 # sequences 00-05 and 09 (every 3rd pair) and on d0-d2 (every 2nd pair).
 # usage: training/scorer/harvest.sh [DASHPOSE_BINARY]   (REGRESSOR_SEQ overrides the sequence root;
 # MATCHER=learned harvests the learned matcher's matches with the epipolar encoding, what
-# `eval --mode full` estimates from, into training/runs/scorer-learned)
+# `eval --mode full` estimates from, into training/runs/scorer-learned; SCORER_RUN=DIR writes
+# there instead, so a new harvest does not mix with an old one)
 set -euo pipefail
 B=${1:-target/release/dashpose}
 SEQ=${REGRESSOR_SEQ:-training/runs/regressor-data/seq}
 P=${DASHPOSE_DATA:-../shared/data}/kitti_odom_gt_poses/poses
 MATCHER=${MATCHER:-mnn}
-R=training/runs/scorer$([ "$MATCHER" = mnn ] || echo "-$MATCHER")
+R=${SCORER_RUN:-training/runs/scorer$([ "$MATCHER" = mnn ] || echo "-$MATCHER")}
 mkdir -p $R/synth
 synth() { $B synth --out $R/synth/$1 --trajectory $P/$2.txt --start-frame $3 --frames 60 --size 640x194 --seed $4 "${@:5}"; }
 synth d0 05 1200 501 --degrade 0.6 --movers 5 --leading-vehicle 0.9
