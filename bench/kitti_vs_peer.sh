@@ -4,7 +4,7 @@
 # comparable. Prints a markdown table; raw JSON goes to bench/out/.
 # usage: bench/kitti_vs_peer.sh [MODE] [FEATURES]      (defaults: ransac sift)
 # DASHPOSE_BIN=path runs that binary (a copy, so a rebuild during the run cannot swap it).
-# MATCHER=learned|mnn (default mnn: mutual NN + the feature stage's ratio test, the classical
+# MATCHER=learned|mnn (default mnn: mutual NN + the 0.8 ratio test, the classical
 # baseline this bench measures extractors with; the learned matcher was trained on SIFT only).
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -62,6 +62,19 @@ def read_feat(path: str):
     return w, h, kp.copy(), desc.copy()
 
 
+def load_feat(path: str):
+    """Keypoints and float16 descriptors of one blob, as the matcher's training holds them.
+    Blobs written before the RootSIFT NaN fix (sift/descriptor.rs) hold NaN in 3 of 2,960 frames'
+    descriptors; zeroing them matches nothing, as the fix now does."""
+    _, _, kp, desc = read_feat(path)
+    return kp, np.nan_to_num(desc, nan=0.0).astype(np.float16)
+
+
+def in_image(xy: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Whether each point lies on the image (pixel centres 0 .. size - 1)."""
+    return (xy[:, 0] >= 0) & (xy[:, 0] <= width - 1) & (xy[:, 1] >= 0) & (xy[:, 1] <= height - 1)
+
+
 def segment_dirs(out: str, idx: int) -> list:
     """(name, split, folder) of the clean and degraded renders of SEGMENTS[idx]."""
     split = SEGMENTS[idx][0]
@@ -116,11 +129,9 @@ class Sequence:
         self.kp, self.desc, self.depth, self.dynamic = [], [], [], []
         for n in names:
             stem = os.path.splitext(n)[0]
-            _, _, kp, desc = read_feat(os.path.join(feat_dir, stem + ".feat"))
+            kp, desc = load_feat(os.path.join(feat_dir, stem + ".feat"))
             self.kp.append(kp)
-            # Blobs written before the RootSIFT NaN fix (sift/descriptor.rs) hold NaN in 3 of
-            # 2,960 frames' descriptors; zeroing them matches nothing, as the fix now does.
-            self.desc.append(np.nan_to_num(desc, nan=0.0).astype(np.float16))
+            self.desc.append(desc)
             d = cv2.imread(os.path.join(folder, "depth", stem + ".png"), cv2.IMREAD_UNCHANGED)
             self.depth.append(d.astype(np.float32) / 1000.0)
             m = cv2.imread(os.path.join(folder, "dynamic", stem + ".png"), cv2.IMREAD_UNCHANGED)
@@ -144,7 +155,7 @@ class Sequence:
         (sky, depth edge)."""
         K, Ki = self.K, np.linalg.inv(self.K)
         z = sample_at(self.depth[a], xy)
-        R, t = relative_pose(self.poses[a], self.poses[b])
+        R, t = self.relative_pose(a, b)
         rays = (Ki @ np.c_[xy, np.ones(len(xy))].T).T
         X_b = (R @ (rays * z[:, None]).T).T + t
         zb = X_b[:, 2]
@@ -154,7 +165,7 @@ class Sequence:
         state = np.full(len(xy), -1, np.int8)
         known = z > 0
         in_front = zb > 0.1
-        inside = in_front & (xy_b[:, 0] >= 0) & (xy_b[:, 0] <= self.width - 1) & (xy_b[:, 1] >= 0) & (xy_b[:, 1] <= self.height - 1)
+        inside = in_front & in_image(xy_b, self.width, self.height)
         z_map = sample_at(self.depth[b], np.where(inside[:, None], xy_b, -1.0))
         agree = inside & (z_map > 0) & (np.abs(z_map - zb) < DEPTH_AGREE_FRACTION * zb)
         occluded = inside & (z_map > 0) & (z_map < (1 - OCCLUDED_FRACTION) * zb)
@@ -197,8 +208,9 @@ def sample_at(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 
 def ground_truth(seq, a: int, b: int, idx_a: np.ndarray, idx_b: np.ndarray):
-    """Labels (`seq`: a `Sequence` or a `homography.HomographyPairs`) of keypoint subsets idx_a of frame a and idx_b of frame b: matches (k, 2) as
-    positions into the subsets, and per-keypoint flags `unmatched_a`, `unmatched_b`."""
+    """Labels of keypoint subsets idx_a of frame a and idx_b of frame b of `seq` (a `Sequence` or
+    a `homography.HomographyPairs`): matches (k, 2) as positions into the subsets, and
+    per-keypoint flags `unmatched_a`, `unmatched_b`."""
     xa, xb = seq.kp[a][idx_a, :2], seq.kp[b][idx_b, :2]
     pa, sa = seq.project(a, b, xa)
     pb, sb = seq.project(b, a, xb)

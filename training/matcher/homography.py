@@ -31,7 +31,7 @@ import numpy as np
 
 from extractor.data import degrade, load_frames, random_homography, repo_root, warp_points
 
-from .data import KEYPOINTS, dashpose_binary, read_feat
+from .data import KEYPOINTS, dashpose_binary, in_image, load_feat
 
 WIDTH, HEIGHT = 640, 384
 PAIRS_PER_FRAME = {"train": 2, "val": 1}
@@ -106,9 +106,9 @@ class HomographyPairs:
         self.kp, self.desc = [], []
         for k in range(len(self.H)):
             for side in "ab":
-                _, _, kp, desc = read_feat(os.path.join(root, "feat", f"{k:05d}_{side}.feat"))
+                kp, desc = load_feat(os.path.join(root, "feat", f"{k:05d}_{side}.feat"))
                 self.kp.append(kp)
-                self.desc.append(np.nan_to_num(desc, nan=0.0).astype(np.float16))
+                self.desc.append(desc)
 
     def __len__(self):
         return len(self.kp)
@@ -128,8 +128,7 @@ class HomographyPairs:
     def project(self, a, b, xy):
         """As `Sequence.project`: every keypoint is either seen in b (1) or has no partner (0)."""
         xy_b = warp_points(self.homography(a, b), xy)
-        inside = (xy_b[:, 0] >= 0) & (xy_b[:, 0] <= self.width - 1) & (xy_b[:, 1] >= 0) & (xy_b[:, 1] <= self.height - 1)
-        return xy_b, inside.astype(np.int8)
+        return xy_b, in_image(xy_b, self.width, self.height).astype(np.int8)
 
     def geometric_error_px(self, a, b, xa, xb):
         """Symmetric transfer error of matches under the true homography."""
