@@ -234,6 +234,16 @@ def validate(net, val_pairs, homography_pairs):
     return out
 
 
+def load_weights(net, path, config):
+    """Loads a checkpoint's weights into `net` (built from `config`) and returns the checkpoint;
+    a checkpoint of another network size is an error naming both."""
+    ck = torch.load(path, weights_only=False)
+    if ck.get("config", config) != config:
+        raise SystemExit(f"{path} holds a {ck['config']} network, not {config}")
+    net.load_state_dict(ck["model"])
+    return ck
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default="runs/matcher-data")
@@ -268,15 +278,9 @@ def main():
     step, best = 0, float("inf")
     last = os.path.join(args.run_dir, "last.pt")
     if args.init and not (args.resume and os.path.exists(last)):
-        ck = torch.load(args.init, weights_only=False)
-        if ck.get("config", config) != config:
-            raise SystemExit(f"{args.init} holds a {ck['config']} network, not {config}")
-        net.load_state_dict(ck["model"])
+        load_weights(net, args.init, config)
     if args.resume and os.path.exists(last):
-        ck = torch.load(last, weights_only=False)
-        if ck.get("config", config) != config:
-            raise SystemExit(f"{last} holds a {ck['config']} network, not {config}")
-        net.load_state_dict(ck["model"])
+        ck = load_weights(net, last, config)
         opt.load_state_dict(ck["opt"])
         step, best = ck["step"], ck["best"]
     rng = np.random.default_rng(step + 1)
