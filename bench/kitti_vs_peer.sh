@@ -6,6 +6,7 @@
 # DASHPOSE_BIN=path runs that binary (a copy, so a rebuild during the run cannot swap it).
 # MATCHER=learned|mnn (default mnn: mutual NN + the 0.8 ratio test, the classical
 # baseline this bench measures extractors with; the learned matcher was trained on SIFT only).
+# EVAL_ARGS="..." adds eval flags (e.g. --no-refine); they label the row and the JSON file.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 mode=${1:-ransac}
@@ -13,21 +14,25 @@ features=${2:-sift}
 source bench/common.sh
 bin=${DASHPOSE_BIN:-target/release/dashpose}
 matcher=${MATCHER:-mnn}
+extra=${EVAL_ARGS:-}
+tag=$(printf '%s' "$extra" | tr -c 'a-zA-Z0-9.' '_')
 seq_clean=$shared/kitti_odom_06_f000-050
 echo "| sequence | method | AUC@5 | AUC@10 | AUC@20 | failures | median err (deg) | median ms/pair |"
 echo "| --- | --- | --- | --- | --- | --- | --- | --- |"
 for variant in clean degraded; do
   seq=$seq_clean
   [ "$variant" = degraded ] && seq=$out/kitti06_degraded
-  "$bin" eval --sequence "$seq" --mode "$mode" --features "$features" --matcher "$matcher" --json \
-    > "$out/dashpose_${mode}_${features}_$variant.json"
+  ours=$out/dashpose_${mode}_${features}${tag:+_$tag}_$variant.json
+  # shellcheck disable=SC2086 # EVAL_ARGS is a list of flags
+  "$bin" eval --sequence "$seq" --mode "$mode" --features "$features" --matcher "$matcher" $extra --json \
+    > "$ours"
   $py ../shared/bench/peer_relpose.py "$seq" --methods sift+opencv_MAGSAC,sift+poselib \
     > "$out/peer_$variant.json"
-  $py - "$variant" "$mode" "$features" "$out/dashpose_${mode}_${features}_$variant.json" "$out/peer_$variant.json" <<'PY'
+  $py - "$variant" "$mode" "$features" "$ours" "$out/peer_$variant.json" "$extra" <<'PY'
 import json, sys
-variant, mode, features, ours, peer = sys.argv[1:]
+variant, mode, features, ours, peer, extra = sys.argv[1:]
 o = json.load(open(ours))
-print(f"| KITTI 06 {variant} | dashpose {mode} ({features}, {o['matcher']}) | {o['auc5']:.4f} | {o['auc10']:.4f} | {o['auc20']:.4f} "
+print(f"| KITTI 06 {variant} | dashpose {mode} ({features}, {o['matcher']}{', ' + extra if extra else ''}) | {o['auc5']:.4f} | {o['auc10']:.4f} | {o['auc20']:.4f} "
       f"| {o['failures']}/{o['pairs']} | {o['median_err_deg'] if o['median_err_deg'] is None else round(o['median_err_deg'], 3)} "
       f"| {o['ms_per_pair'].get('total', float('nan')):.1f} |")
 for name, r in json.load(open(peer)).items():

@@ -42,9 +42,9 @@ SPEED_SIZE = (1241, 376)
 
 def read_feat(path):
     b = open(path, "rb").read()
-    assert b[:8] == b"DPFEAT01", path
+    assert b[:8] in (b"DPFEAT01", b"DPFEAT02", b"DPFEAT03"), path
     w, h, n, d = struct.unpack("<4I", b[8:24])
-    f = np.frombuffer(b, dtype="<f4", offset=24)
+    f = np.frombuffer(b, dtype="<f4", count=n * (5 + d), offset=24)  # later sections not read
     kp = f[: n * 5].reshape(n, 5)
     desc = f[n * 5:].reshape(n, d)
     return kp[:, :2].astype(np.float64), desc.astype(np.float32)

@@ -37,6 +37,7 @@ fn features(points: &[Point2<f64>], rng: &mut rand_chacha::ChaCha8Rng) -> Featur
             .map(|_| rng.gen::<f32>() * 0.2)
             .collect(),
         prior_map: None,
+        patches: None,
     }
 }
 

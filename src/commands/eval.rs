@@ -52,6 +52,14 @@ pub struct Args {
     /// Lowe's ratio of the mutual-NN matcher (accept when d1 < ratio · d2; 1 turns the test off).
     #[arg(long, default_value_t = crate::pipeline::matching::DEFAULT_RATIO)]
     ratio: f32,
+    /// Keep the detected keypoint positions: no NCC re-localisation of the matches in frame B
+    /// (`pipeline/refine.rs`; it runs only with learned features, which carry patches).
+    #[arg(long)]
+    no_refine: bool,
+    /// RANSAC inlier threshold, pixels (Sampson); default: the feature stage's
+    /// (`FeatureKind::ransac_threshold_px`).
+    #[arg(long)]
+    ransac_threshold: Option<f64>,
     /// How prior-scorer picks from its top-100 batch: learned (the scorer), msac or inliers
     /// (the same batch scored classically, to isolate the network's gain).
     #[arg(long, default_value = "learned")]
@@ -77,6 +85,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         anyhow::bail!("--ratio must be in (0, 1], got {}", args.ratio);
     }
     config.matching.ratio = args.ratio;
+    config.matching.refine = !args.no_refine;
     config.batch_pick = BatchPick::parse(&args.batch_pick).with_context(|| {
         format!(
             "unknown --batch-pick `{}` (expected one of: {})",
@@ -85,6 +94,12 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         )
     })?;
     config.ransac.seed = args.seed;
+    if let Some(px) = args.ransac_threshold {
+        if !(px.is_finite() && px > 0.0) {
+            anyhow::bail!("--ransac-threshold must be a positive number of pixels, got {px}");
+        }
+        config.ransac.threshold_px = px;
+    }
     let options = EvalOptions {
         sequence: args.sequence,
         pairs_file: args.pairs,

@@ -19,7 +19,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 
 use crate::dataset;
-use crate::pipeline::estimate::matched_points;
+use crate::pipeline::refine::matched_points;
 use crate::pipeline::scorer::{self, BatchPick, ScoredInputs};
 use crate::pipeline::{image_io, FeatureKind, MatcherKind, Mode, Pipeline, PipelineConfig};
 
@@ -117,7 +117,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             tracing::warn!(pair = n, "no motion prior; pair skipped");
             continue;
         };
-        let (points_a, points_b) = matched_points(fa, fb, &estimate.matches);
+        let refine = pipeline.config().matching.refine;
+        let (points_a, points_b) = matched_points(fa, fb, &estimate.matches, refine);
         let inputs = ScoredInputs {
             a: fa,
             b: fb,

@@ -5,11 +5,10 @@
 //! stores and serves for a pair (pose, matches, inlier flags, timings) and, when no pose could be
 //! found, the reason.
 
-use nalgebra::Point2;
-
 use super::features::Features;
 use super::matcher::LearnedMatcher;
 use super::matching::{adaptive_band_px, match_guided, match_mutual_nearest, Match};
+use super::refine::matched_points;
 use super::scorer::{self, ScoredInputs, ScorerSlot};
 use super::timings::StageTimings;
 use super::PipelineConfig;
@@ -29,6 +28,9 @@ pub struct PairEstimate {
     /// The motion prior, once a regressor exists.
     pub prior: Option<RelativePose>,
     pub matches: Vec<Match>,
+    /// Per match, the position in B the estimator used: the keypoint as detected, or where
+    /// `refine.rs` moved it (learned features).
+    pub points_b: Vec<[f32; 2]>,
     /// One flag per match: inlier of the returned pose.
     pub inliers: Vec<bool>,
     pub num_inliers: usize,
@@ -107,7 +109,10 @@ pub fn estimate_pair(
         });
     }
     out.inliers = vec![false; out.matches.len()];
-    let (points_a, points_b) = matched_points(a, b, &out.matches);
+    let (points_a, points_b) = out.timings.time("refine", || {
+        matched_points(a, b, &out.matches, config.matching.refine)
+    });
+    out.points_b = points_b.iter().map(|p| [p.x as f32, p.y as f32]).collect();
     let matches = &out.matches;
     let report = out.timings.time("ransac", || match (scorer, prior) {
         (Some(ScorerSlot(session)), Some(prior)) => {
@@ -146,24 +151,6 @@ pub fn estimate_pair(
         Err(err) => out.failure = Some(err),
     }
     out
-}
-
-/// The pixel positions of each match's keypoints in A and in B (what the estimators take).
-pub fn matched_points(
-    a: &Features,
-    b: &Features,
-    matches: &[Match],
-) -> (Vec<Point2<f64>>, Vec<Point2<f64>>) {
-    matches
-        .iter()
-        .map(|m| {
-            let (ka, kb) = (&a.keypoints[m.a as usize], &b.keypoints[m.b as usize]);
-            (
-                Point2::new(ka.x as f64, ka.y as f64),
-                Point2::new(kb.x as f64, kb.y as f64),
-            )
-        })
-        .unzip()
 }
 
 #[cfg(test)]

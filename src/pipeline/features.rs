@@ -6,6 +6,7 @@
 use image::GrayImage;
 
 use super::learned::DenseMap;
+use super::refine::KeypointPatches;
 use super::PipelineError;
 
 /// One keypoint in pixel coordinates of the frame it was detected in.
@@ -31,6 +32,9 @@ pub struct Features {
     pub descriptors: Vec<f32>,
     /// Dense descriptor map at the regressor's input size (`prior::MotionPrior::map`).
     pub prior_map: Option<PriorMap>,
+    /// One pixel patch per keypoint for match refinement (`refine.rs`); the learned extractor
+    /// cuts them, SIFT (already sub-pixel accurate at 1 px) does not.
+    pub patches: Option<KeypointPatches>,
 }
 
 /// An owned dense descriptor map, channel-major (`data[(c * rows + y) * cols + x]`).
@@ -62,8 +66,10 @@ pub trait FeatureExtractor: Send {
 }
 
 /// Magic and version of the blob format: bump the version on any layout change. Version 2 adds
-/// the optional prior map after the descriptors; version 1 blobs (no map) still read.
-const BLOB_MAGIC: &[u8; 8] = b"DPFEAT02";
+/// the optional prior map after the descriptors, version 3 the optional keypoint patches after
+/// the map; version 1 (no map) and 2 (no patches) blobs still read.
+const BLOB_MAGIC: &[u8; 8] = b"DPFEAT03";
+const BLOB_MAGIC_V2: &[u8; 8] = b"DPFEAT02";
 const BLOB_MAGIC_V1: &[u8; 8] = b"DPFEAT01";
 const KEYPOINT_FLOATS: usize = 5;
 
@@ -117,6 +123,14 @@ impl Features {
                 }
             }
         }
+        match &self.patches {
+            None => out.extend_from_slice(&0u32.to_le_bytes()),
+            Some(p) => {
+                out.extend_from_slice(&1u32.to_le_bytes());
+                out.extend_from_slice(&(p.side as u32).to_le_bytes());
+                out.extend_from_slice(&p.data);
+            }
+        }
         out
     }
 
@@ -124,9 +138,10 @@ impl Features {
     pub fn from_bytes(bytes: &[u8]) -> Result<Features, PipelineError> {
         let corrupt = |why: &str| PipelineError::CorruptFeatures(why.to_string());
         let version = match bytes.get(..8) {
-            Some(m) if m == BLOB_MAGIC => 2,
+            Some(m) if m == BLOB_MAGIC => 3,
+            Some(m) if m == BLOB_MAGIC_V2 => 2,
             Some(m) if m == BLOB_MAGIC_V1 => 1,
-            _ => return Err(corrupt("missing DPFEAT02 (or DPFEAT01) header")),
+            _ => return Err(corrupt("missing DPFEAT03 (or DPFEAT02, DPFEAT01) header")),
         };
         let word_at = |offset: usize| -> Option<u32> {
             let b = bytes.get(offset..offset + 4)?;
@@ -142,22 +157,27 @@ impl Features {
         let features_end = floats
             .checked_mul(4)
             .and_then(|n| n.checked_add(24))
-            .ok_or_else(|| corrupt("counts overflow"))?;
-        let wrong_size = || {
-            corrupt(&format!(
-                "{} bytes for {count} keypoints of {dim}-D descriptors",
-                bytes.len()
-            ))
+            .filter(|&end| end <= bytes.len())
+            .ok_or_else(|| {
+                corrupt(&format!(
+                    "{} bytes for {count} keypoints of {dim}-D descriptors",
+                    bytes.len()
+                ))
+            })?;
+        // Optional sections after the descriptors, each behind a u32 flag: the map (v2+), then
+        // the patches (v3).
+        let mut rest = &bytes[features_end..];
+        let prior_map = match version >= 2 && read_flag(&mut rest)? {
+            true => Some(read_prior_map(&mut rest)?),
+            false => None,
         };
-        let prior_map = match version {
-            1 if bytes.len() == features_end => None,
-            2 => match word_at(features_end) {
-                Some(0) if bytes.len() == features_end + 4 => None,
-                Some(1) => Some(read_prior_map(&bytes[features_end + 4..])?),
-                _ => return Err(wrong_size()),
-            },
-            _ => return Err(wrong_size()),
+        let patches = match version >= 3 && read_flag(&mut rest)? {
+            true => Some(read_patches(&mut rest, count)?),
+            false => None,
         };
+        if !rest.is_empty() {
+            return Err(corrupt(&format!("{} trailing bytes", rest.len())));
+        }
         let mut values = bytes[24..features_end]
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]));
@@ -182,32 +202,49 @@ impl Features {
             descriptor_dim: dim,
             descriptors,
             prior_map,
+            patches,
         })
     }
 }
 
-/// The map section of a version-2 blob: dim, rows, cols (u32) and `dim * rows * cols` f16.
-fn read_prior_map(bytes: &[u8]) -> Result<PriorMap, PipelineError> {
+/// A section's u32 presence flag (0 or 1); `rest` moves past it.
+fn read_flag(rest: &mut &[u8]) -> Result<bool, PipelineError> {
     let corrupt = |why: String| PipelineError::CorruptFeatures(why);
-    let header: Vec<usize> = bytes
-        .get(..12)
-        .ok_or_else(|| corrupt("prior map header truncated".into()))?
+    let (head, tail) = rest
+        .split_at_checked(4)
+        .ok_or_else(|| corrupt("section flag truncated".into()))?;
+    *rest = tail;
+    match u32::from_le_bytes([head[0], head[1], head[2], head[3]]) {
+        0 => Ok(false),
+        1 => Ok(true),
+        v => Err(corrupt(format!("section flag {v} (expected 0 or 1)"))),
+    }
+}
+
+/// The map section: dim, rows, cols (u32) and `dim * rows * cols` f16; `rest` moves past it.
+fn read_prior_map(rest: &mut &[u8]) -> Result<PriorMap, PipelineError> {
+    let corrupt = |why: String| PipelineError::CorruptFeatures(why);
+    let (head, tail) = rest
+        .split_at_checked(12)
+        .ok_or_else(|| corrupt("prior map header truncated".into()))?;
+    let header: Vec<usize> = head
         .chunks_exact(4)
         .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]) as usize)
         .collect();
     let (dim, rows, cols) = (header[0], header[1], header[2]);
-    let values = dim
+    let bytes = dim
         .checked_mul(rows)
         .and_then(|n| n.checked_mul(cols))
+        .and_then(|n| n.checked_mul(2))
         .ok_or_else(|| corrupt("prior map sizes overflow".into()))?;
-    if bytes.len() - 12 != values.saturating_mul(2) {
-        return Err(corrupt(format!(
-            "prior map of {dim}x{rows}x{cols} needs {} bytes, found {}",
-            values.saturating_mul(2),
-            bytes.len() - 12
-        )));
-    }
-    let data = bytes[12..]
+    let (values, tail) = tail.split_at_checked(bytes).ok_or_else(|| {
+        corrupt(format!(
+            "prior map of {dim}x{rows}x{cols} needs {bytes} bytes, found {}",
+            tail.len()
+        ))
+    })?;
+    *rest = tail;
+    let data = values
         .chunks_exact(2)
         .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
         .collect();
@@ -216,6 +253,30 @@ fn read_prior_map(bytes: &[u8]) -> Result<PriorMap, PipelineError> {
         rows,
         cols,
         data,
+    })
+}
+
+/// The patch section: side (u32) and `count * side²` bytes; `rest` moves past it.
+fn read_patches(rest: &mut &[u8], count: usize) -> Result<KeypointPatches, PipelineError> {
+    let corrupt = |why: String| PipelineError::CorruptFeatures(why);
+    let (head, tail) = rest
+        .split_at_checked(4)
+        .ok_or_else(|| corrupt("patch header truncated".into()))?;
+    let side = u32::from_le_bytes([head[0], head[1], head[2], head[3]]) as usize;
+    let bytes = side
+        .checked_mul(side)
+        .and_then(|n| n.checked_mul(count))
+        .ok_or_else(|| corrupt("patch sizes overflow".into()))?;
+    let (data, tail) = tail.split_at_checked(bytes).ok_or_else(|| {
+        corrupt(format!(
+            "{count} patches of {side}x{side} need {bytes} bytes, found {}",
+            tail.len()
+        ))
+    })?;
+    *rest = tail;
+    Ok(KeypointPatches {
+        side,
+        data: data.to_vec(),
     })
 }
 
@@ -246,6 +307,7 @@ mod tests {
             descriptor_dim: 3,
             descriptors: vec![0.1, 0.2, 0.3, 0.4, 0.5, 0.6],
             prior_map: None,
+            patches: None,
         }
     }
 
@@ -274,18 +336,50 @@ mod tests {
         assert_eq!(Features::from_bytes(&f.to_bytes()).unwrap(), f);
     }
 
+    fn with_patches() -> Features {
+        Features {
+            patches: Some(KeypointPatches {
+                side: 3,
+                data: (0..18).collect(),
+            }),
+            ..with_map()
+        }
+    }
+
     #[test]
-    fn version_1_blobs_still_read() {
+    fn blob_round_trip_with_patches() {
+        let f = with_patches();
+        assert_eq!(Features::from_bytes(&f.to_bytes()).unwrap(), f);
+    }
+
+    #[test]
+    fn version_1_and_2_blobs_still_read() {
         let f = sample();
         let mut bytes = f.to_bytes();
-        bytes.truncate(bytes.len() - 4); // v1 had no map section
+        bytes.truncate(bytes.len() - 8); // v1 had neither the map nor the patch section
         bytes[..8].copy_from_slice(BLOB_MAGIC_V1);
+        assert_eq!(Features::from_bytes(&bytes).unwrap(), f);
+        let f = with_map();
+        let mut bytes = f.to_bytes();
+        bytes.truncate(bytes.len() - 4); // v2 had no patch section
+        bytes[..8].copy_from_slice(BLOB_MAGIC_V2);
         assert_eq!(Features::from_bytes(&bytes).unwrap(), f);
     }
 
     #[test]
+    fn trailing_bytes_and_bad_section_flags_are_errors() {
+        let mut bytes = with_patches().to_bytes();
+        bytes.push(0);
+        assert!(Features::from_bytes(&bytes).is_err());
+        let mut bytes = sample().to_bytes();
+        let n = bytes.len();
+        bytes[n - 4] = 7; // the patch flag
+        assert!(Features::from_bytes(&bytes).is_err());
+    }
+
+    #[test]
     fn truncated_blob_is_an_error() {
-        for f in [sample(), with_map()] {
+        for f in [sample(), with_map(), with_patches()] {
             let bytes = f.to_bytes();
             for cut in [0, 7, 23, 30, bytes.len() - 13, bytes.len() - 1] {
                 assert!(Features::from_bytes(&bytes[..cut]).is_err(), "cut at {cut}");

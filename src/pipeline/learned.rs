@@ -11,6 +11,8 @@
 //! L2-normalised, so `matching.rs`'s `2-2·dot` distance holds. The dense map of the last frame
 //! stays readable ([`LearnedExtractor::dense_map`]) for the regressor's correlation.
 //!
+//! Each keypoint also gets its pixel patch (`refine.rs`) for match re-localisation.
+//!
 //! Uses `onnx` (the only module that imports `ort`) and `features`; one instance per compute
 //! thread, as the pipeline owns one extractor per thread.
 
@@ -21,6 +23,7 @@ use image::GrayImage;
 use super::features::{FeatureExtractor, Features, Keypoint};
 use super::image_io::check_frame_size;
 use super::onnx::{repo_root, OnnxModel, OutputTensor};
+use super::refine::KeypointPatches;
 use super::PipelineError;
 
 /// Environment variable that overrides the model path.
@@ -272,7 +275,7 @@ impl LearnedExtractor {
 }
 
 /// Sub-pixel offset of a peak from its value `c` and its neighbours `lo`, `hi` along one axis.
-fn parabola_offset(lo: f32, c: f32, hi: f32) -> f32 {
+pub(crate) fn parabola_offset(lo: f32, c: f32, hi: f32) -> f32 {
     let den = lo - 2.0 * c + hi;
     if den < 0.0 {
         (0.5 * (lo - hi) / den).clamp(-0.5, 0.5)
@@ -321,6 +324,7 @@ impl FeatureExtractor for LearnedExtractor {
             descriptor_dim: dim,
             descriptors: vec![0.0; self.candidates.len() * dim],
             prior_map: None,
+            patches: None,
         };
         let Some(map) = self.dense_map() else {
             return Err(self.output_error("descriptor map vanished".into()));
@@ -349,6 +353,7 @@ impl FeatureExtractor for LearnedExtractor {
             });
         }
         self.outputs[0].data = heat;
+        features.patches = Some(KeypointPatches::cut(image, &features.keypoints));
         Ok(features)
     }
 }
@@ -420,6 +425,14 @@ mod tests {
         let map = ex.dense_map().expect("dense map of the last frame");
         assert_eq!((map.rows, map.cols), (26, 38));
         assert_eq!(map.dim, f.descriptor_dim);
+        // One refinement patch per keypoint, centred on it.
+        let patches = f.patches.as_ref().expect("learned features carry patches");
+        assert_eq!(patches.side, crate::pipeline::refine::PATCH_SIDE);
+        assert_eq!(patches.data.len(), f.len() * patches.side * patches.side);
+        let (k, c) = (&f.keypoints[0], patches.side / 2);
+        let centre = patches.get(0).expect("first patch")[c * patches.side + c];
+        let pixel = img.get_pixel(k.x.round() as u32, k.y.round() as u32)[0];
+        assert_eq!(centre, pixel);
     }
 
     #[test]

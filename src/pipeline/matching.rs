@@ -55,6 +55,9 @@ pub struct MatchOptions {
     pub mutual: bool,
     /// Re-match inside the motion prior's epipolar band when a prior exists ([`match_guided`]).
     pub guided: bool,
+    /// Re-localise each match in B by normalised cross-correlation when both frames carry
+    /// keypoint patches (`refine.rs`; the learned extractor cuts them).
+    pub refine: bool,
 }
 
 impl Default for MatchOptions {
@@ -63,6 +66,7 @@ impl Default for MatchOptions {
             ratio: DEFAULT_RATIO,
             mutual: true,
             guided: false,
+            refine: true,
         }
     }
 }
@@ -308,6 +312,7 @@ mod tests {
             descriptor_dim: 2,
             descriptors: descs.iter().flatten().copied().collect(),
             prior_map: None,
+            patches: None,
         }
     }
 

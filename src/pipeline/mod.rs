@@ -22,6 +22,7 @@ pub mod matcher;
 pub mod matching;
 pub mod onnx;
 pub mod prior;
+pub mod refine;
 pub mod scorer;
 pub mod sift;
 pub mod timings;

@@ -379,6 +379,8 @@ pub fn stored_telemetry(blobs: &Blobs, job: JobId) -> Option<telemetry::ClipTele
 }
 
 /// Keypoints taking part in a match, each listed once, and matches indexing into those lists.
+/// Frame j's positions are where the estimator used them (`PairEstimate::points_b`: refined for
+/// learned features), so the served matches are the ones the pose was fitted to.
 fn match_record(a: &Features, b: &Features, estimate: &PairEstimate) -> MatchRecord {
     let mut record = MatchRecord {
         keypoints_i: Vec::new(),
@@ -387,19 +389,25 @@ fn match_record(a: &Features, b: &Features, estimate: &PairEstimate) -> MatchRec
         inliers: estimate.inliers.clone(),
     };
     let (mut index_i, mut index_j) = (HashMap::new(), HashMap::new());
-    for m in &estimate.matches {
-        let slot = |map: &mut HashMap<u32, u32>, list: &mut Vec<[f32; 2]>, f: &Features, k: u32| {
-            *map.entry(k).or_insert_with(|| {
-                let kp = f
-                    .keypoints
-                    .get(k as usize)
-                    .map_or([f32::NAN; 2], |kp| [kp.x, kp.y]);
-                list.push(kp);
-                (list.len() - 1) as u32
-            })
-        };
-        let ia = slot(&mut index_i, &mut record.keypoints_i, a, m.a);
-        let ib = slot(&mut index_j, &mut record.keypoints_j, b, m.b);
+    let detected = |f: &Features, k: u32| {
+        f.keypoints
+            .get(k as usize)
+            .map_or([f32::NAN; 2], |kp| [kp.x, kp.y])
+    };
+    let slot = |map: &mut HashMap<u32, u32>, list: &mut Vec<[f32; 2]>, k: u32, at: [f32; 2]| {
+        *map.entry(k).or_insert_with(|| {
+            list.push(at);
+            (list.len() - 1) as u32
+        })
+    };
+    for (n, m) in estimate.matches.iter().enumerate() {
+        let at_b = estimate
+            .points_b
+            .get(n)
+            .copied()
+            .unwrap_or(detected(b, m.b));
+        let ia = slot(&mut index_i, &mut record.keypoints_i, m.a, detected(a, m.a));
+        let ib = slot(&mut index_j, &mut record.keypoints_j, m.b, at_b);
         record.matches.push([ia, ib]);
     }
     record

@@ -214,6 +214,7 @@ impl Compute for TableCompute {
             descriptor_dim: 1,
             descriptors: vec![k as f32],
             prior_map: None,
+            patches: None,
         };
         Ok((features, timings))
     }

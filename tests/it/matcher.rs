@@ -161,6 +161,7 @@ fn pruned_matching_maps_matches_back_to_the_full_frames() {
         descriptor_dim: DESCRIPTOR_DIM,
         descriptors,
         prior_map: None,
+        patches: None,
     };
     // A's keypoint 100 + 2k is B's keypoint n - 1 - k: partners sit at the far end of B.
     let partner_of = |i: usize| {

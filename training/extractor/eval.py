@@ -9,6 +9,10 @@ data.degrade at full strength. Per method, with the same keypoint budget:
   repeatability@3px: keypoints of A whose warp lands in B with a keypoint of B within 3 px;
   MMA@1/3/5px: mutual-nearest-neighbour descriptor matches whose warped error is below t;
   correct@3px: number of such matches per pair (mean).
+`learned_ncc` is `learned_subpixel` with each match's B position re-localised by normalised
+cross-correlation (`ncc_refine`, as src/pipeline/refine.rs does); `--ncc-half H --ncc-search S`
+sets its template half-size and search range (the Rust defaults, 3 and 3, were chosen with this
+script: mean MMA@1 over clean and degraded).
 """
 
 import argparse
@@ -87,7 +91,40 @@ class SiftExtractor:
         return pts, d
 
 
-def score(pts_a, da, pts_b, db, H, shape_b):
+def ncc_refine(img_a, img_b, pa, pb, half, search):
+    """B positions of the matches (pa[k], pb[k]) re-localised by NCC, as src/pipeline/refine.rs:
+    A's (2 half + 1)² template at round(pa) over ±search px around round(pb), parabola at the
+    peak, plus A's sub-pixel part; kept where the patch crosses the edge, the template is flat or
+    the peak NCC is <= 0."""
+    out = pb.copy()
+    r = half + search
+    ra, rb = np.round(pa).astype(int), np.round(pb).astype(int)
+    fa, fb = img_a.astype(np.float32), img_b.astype(np.float32)
+    for k in range(len(pa)):
+        (xa, ya), (xb, yb) = ra[k], rb[k]
+        h, w = img_a.shape
+        if not (r <= xa < w - r and r <= ya < h - r and r <= xb < w - r and r <= yb < h - r):
+            continue
+        t = fa[ya - half:ya + half + 1, xa - half:xa + half + 1]
+        if t.std() < 1e-3:
+            continue
+        c = cv2.matchTemplate(fb[yb - r:yb + r + 1, xb - r:xb + r + 1], t, cv2.TM_CCOEFF_NORMED)
+        iy, ix = np.unravel_index(np.argmax(c), c.shape)
+        if c[iy, ix] <= 0:
+            continue
+        off = []
+        for lo, hi, at in [(c[iy, ix - 1] if ix > 0 else None, c[iy, ix + 1] if ix < c.shape[1] - 1 else None, ix),
+                           (c[iy - 1, ix] if iy > 0 else None, c[iy + 1, ix] if iy < c.shape[0] - 1 else None, iy)]:
+            d = 0.0
+            if lo is not None and hi is not None and lo - 2 * c[iy, ix] + hi < 0:
+                d = float(np.clip(0.5 * (lo - hi) / (lo - 2 * c[iy, ix] + hi), -0.5, 0.5))
+            off.append(at - search + d)
+        out[k] = (xb + off[0] + pa[k, 0] - xa, yb + off[1] + pa[k, 1] - ya)
+    return out
+
+
+def score(pts_a, da, pts_b, db, H, shape_b, refine=None):
+    """`refine(pa, pb)` (optional) re-localises the matched B positions before they are scored."""
     h, w = shape_b
     res = {}
     if len(pts_a) == 0 or len(pts_b) == 0:
@@ -97,7 +134,8 @@ def score(pts_a, da, pts_b, db, H, shape_b):
     dist = np.linalg.norm(wa[inside, None] - pts_b[None], axis=2)
     res["rep3"] = float((dist.min(1) < 3).mean()) if inside.any() else 0.0
     m = mutual_nn(da, db)
-    err = np.linalg.norm(wa[m[:, 0]] - pts_b[m[:, 1]], axis=1)
+    matched_b = pts_b[m[:, 1]] if refine is None else refine(pts_a[m[:, 0]], pts_b[m[:, 1]])
+    err = np.linalg.norm(wa[m[:, 0]] - matched_b, axis=1)
     for t in THRESHOLDS:
         res[f"mma{t}"] = float((err < t).mean()) if len(m) else 0.0
     res["correct3"] = int((err < 3).sum())
@@ -114,6 +152,8 @@ def main():
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument("--variants", default="clean,degraded")
+    ap.add_argument("--ncc-half", type=int, default=3)
+    ap.add_argument("--ncc-search", type=int, default=3)
     args = ap.parse_args()
     frames = load_frames(args.frames_dir, "val")
     methods = {
@@ -121,10 +161,11 @@ def main():
         "learned_subpixel": OnnxExtractor(args.onnx, args.max_kp, args.threads, subpixel=True),
         "opencv_sift": SiftExtractor(args.max_kp),
     }
+    refined = {"learned_ncc": "learned_subpixel"}  # same keypoints, matches re-localised
     out = {}
     for variant in args.variants.split(","):
         rng = np.random.default_rng(args.seed)
-        acc = {m: [] for m in methods}
+        acc = {m: [] for m in [*methods, *refined]}
         for _ in range(args.pairs):
             img = frames[int(rng.integers(len(frames)))]
             f = MAX_SIDE / max(img.shape)
@@ -139,8 +180,12 @@ def main():
                 pa, da = ex(a_in)
                 pb, db = ex(b_in)
                 acc[name].append(score(pa, da, pb, db, H, b.shape))
+                for ref_name in [r for r, src in refined.items() if src == name]:
+                    refine = lambda p, q: ncc_refine(a_in, b_in, p, q, args.ncc_half, args.ncc_search)
+                    acc[ref_name].append(score(pa, da, pb, db, H, b.shape, refine))
         out[variant] = {m: {k: round(float(np.mean([r[k] for r in v])), 4) for k in v[0]} for m, v in acc.items()}
-    print(json.dumps({"pairs": args.pairs, "max_kp": args.max_kp, "seed": args.seed, **out}, indent=1))
+    print(json.dumps({"pairs": args.pairs, "max_kp": args.max_kp, "seed": args.seed,
+                      "ncc": [args.ncc_half, args.ncc_search], **out}, indent=1))
 
 
 if __name__ == "__main__":

@@ -41,7 +41,7 @@ DEPTH_AGREE_FRACTION = 0.05
 OCCLUDED_FRACTION = 0.10
 DEGRADE_LEVEL = 0.8
 DEGRADED_MOVERS = 4.0
-FEAT_MAGIC = (b"DPFEAT02", b"DPFEAT01")
+FEAT_MAGIC = (b"DPFEAT03", b"DPFEAT02", b"DPFEAT01")  # the sections after the descriptors are not read
 GAPS = np.arange(3, 14)  # training and validation pairs are (i, i +/- g) frames apart
 
 

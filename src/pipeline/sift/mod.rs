@@ -286,6 +286,7 @@ impl FeatureExtractor for SiftExtractor {
             descriptor_dim: DESCRIPTOR_DIM,
             descriptors,
             prior_map: None,
+            patches: None,
         })
     }
 }
