@@ -25,10 +25,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
-    let config = PipelineConfig {
-        features: args.features.parse::<FeatureKind>()?,
-        ..Default::default()
-    };
+    let config = PipelineConfig::with_features(args.features.parse::<FeatureKind>()?);
     let mut pipeline = Pipeline::new(config)?;
     let (fa, ta) = pipeline.extract(&image_io::load_gray(&args.image_a)?)?;
     let (fb, tb) = pipeline.extract(&image_io::load_gray(&args.image_b)?)?;

@@ -49,15 +49,16 @@ pub struct Args {
     /// sized for it; 4000 for mnn).
     #[arg(long)]
     max_keypoints: Option<usize>,
-    /// Lowe's ratio of the mutual-NN matcher (accept when d1 < ratio · d2; 1 turns the test off).
-    #[arg(long, default_value_t = crate::pipeline::matching::DEFAULT_RATIO)]
-    ratio: f32,
+    /// Lowe's ratio of the mutual-NN matcher (accept when d1 < ratio · d2; 1 turns the test off);
+    /// default: the feature stage's (0.8 SIFT, 0.9 learned; `FeatureKind::default_ratio`).
+    #[arg(long)]
+    ratio: Option<f32>,
     /// Keep the detected keypoint positions: no NCC re-localisation of the matches in frame B
     /// (`pipeline/refine.rs`; it runs only with learned features, which carry patches).
     #[arg(long)]
     no_refine: bool,
-    /// RANSAC inlier threshold, pixels (Sampson); default: the feature stage's
-    /// (`FeatureKind::ransac_threshold_px`).
+    /// RANSAC inlier threshold, pixels (Sampson); default 1 px, as the peer's (for learned
+    /// features 1.5, 2 and 3 px were measured worse on held-out synthetic renders).
     #[arg(long)]
     ransac_threshold: Option<f64>,
     /// How prior-scorer picks from its top-100 batch: learned (the scorer), msac or inliers
@@ -73,18 +74,19 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let matcher = args.matcher.parse::<MatcherKind>()?;
     let mut config = PipelineConfig {
         mode: args.mode.parse::<Mode>()?,
-        features: args.features.parse::<FeatureKind>()?,
         matcher,
         prior: args.with_prior || args.guided || args.prior_fallback,
         prior_fallback: args.prior_fallback,
         max_keypoints: args.max_keypoints.unwrap_or(matcher.default_keypoints()),
-        ..PipelineConfig::default()
+        ..PipelineConfig::with_features(args.features.parse::<FeatureKind>()?)
     };
     config.matching.guided = args.guided;
-    if !(args.ratio > 0.0 && args.ratio <= 1.0) {
-        anyhow::bail!("--ratio must be in (0, 1], got {}", args.ratio);
+    if let Some(ratio) = args.ratio {
+        if !(ratio > 0.0 && ratio <= 1.0) {
+            anyhow::bail!("--ratio must be in (0, 1], got {ratio}");
+        }
+        config.matching.ratio = ratio;
     }
-    config.matching.ratio = args.ratio;
     config.matching.refine = !args.no_refine;
     config.batch_pick = BatchPick::parse(&args.batch_pick).with_context(|| {
         format!(

@@ -30,10 +30,9 @@ pub struct Args {
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let config = PipelineConfig {
         mode: Mode::Ransac,
-        features: args.features.parse::<FeatureKind>()?,
         max_keypoints: args.max_keypoints,
         prior: false,
-        ..PipelineConfig::default()
+        ..PipelineConfig::with_features(args.features.parse::<FeatureKind>()?)
     };
     let mut pipeline = Pipeline::new(config)?;
     std::fs::create_dir_all(&args.out)

@@ -84,11 +84,10 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             MatcherKind::Mnn => Mode::Ransac,
             MatcherKind::Learned => Mode::EpiRansac,
         },
-        features: args.features.parse::<FeatureKind>()?,
         matcher,
         max_keypoints: args.max_keypoints.unwrap_or(matcher.default_keypoints()),
         prior: true,
-        ..PipelineConfig::default()
+        ..PipelineConfig::with_features(args.features.parse::<FeatureKind>()?)
     };
     config.matching.guided = args.guided;
     config.ransac.max_iterations = 1;

@@ -164,7 +164,22 @@ impl FeatureKind {
             FeatureKind::Learned => "learned",
         }
     }
+
+    /// Lowe's ratio of mutual-NN matching for this stage's descriptors. SIFT: 0.8, as Lowe and
+    /// the peer. Learned: 0.9, chosen (with NCC refinement on) on four held-out KITTI-size
+    /// synthetic renders by mean AUC@5 of `eval --mode ransac` (0.8 / 0.85 / 0.9 / 0.95 / 1:
+    /// 0.650 / 0.726 / 0.768 / 0.764 / 0.761; `models/extractor.md`, session 8): its 1/8-resolution
+    /// descriptors make near neighbours similar, so Lowe's 0.8 rejects most true matches.
+    pub fn default_ratio(&self) -> f32 {
+        match self {
+            FeatureKind::Sift => matching::DEFAULT_RATIO,
+            FeatureKind::Learned => LEARNED_RATIO,
+        }
+    }
 }
+
+/// [`FeatureKind::default_ratio`] of the learned extractor.
+pub const LEARNED_RATIO: f32 = 0.9;
 
 impl FromStr for FeatureKind {
     type Err = PipelineError;
@@ -278,6 +293,17 @@ impl Default for PipelineConfig {
 }
 
 impl PipelineConfig {
+    /// The default config with `features` and that stage's matching ratio
+    /// ([`FeatureKind::default_ratio`]); every command and the service start from it.
+    pub fn with_features(features: FeatureKind) -> Self {
+        let mut config = Self {
+            features,
+            ..Self::default()
+        };
+        config.matching.ratio = features.default_ratio();
+        config
+    }
+
     /// What the service's workers run for a job that does not choose: [`PipelineConfig::for_job`]
     /// of [`PipelineChoice::SERVICE_DEFAULT`] (the choice, and why, in README "Per-job pipeline
     /// choice").
@@ -306,10 +332,9 @@ impl PipelineConfig {
         // "Learned matcher and the ablation table": degraded KITTI full 0.815 → 0.844 AUC@5);
         // `eval` keeps it off unless `--prior-fallback`.
         let mut config = Self {
-            features,
             prior: true,
             prior_fallback: true,
-            ..Self::default()
+            ..Self::with_features(features)
         };
         match choice.estimator {
             Estimator::Guided => config.matching.guided = true,
@@ -516,5 +541,7 @@ mod tests {
         assert_eq!(full.max_keypoints, matcher::MATCHER_KEYPOINTS);
         let learned = PipelineConfig::for_job(choice(FeatureStage::Learned, Estimator::Guided));
         assert_eq!(learned.features, FeatureKind::Learned);
+        assert_eq!(learned.matching.ratio, LEARNED_RATIO);
+        assert_eq!(guided.matching.ratio, matching::DEFAULT_RATIO);
     }
 }

@@ -43,16 +43,27 @@ fn eval_names_a_missing_sequence_folder() {
     assert!(stderr(&o).contains("/nonexistent/seq"), "{}", stderr(&o));
 }
 
-#[test]
-fn eval_refuses_a_ratio_outside_zero_to_one() {
-    for bad in ["0", "1.5", "NaN"] {
-        let o = dashpose(&["eval", "--sequence", ".", "--ratio", bad]);
-        assert_eq!(o.status.code(), Some(2), "--ratio {bad}");
+/// Each numeric eval option outside its range is an exit-2 one-line error naming the option.
+fn assert_eval_refuses(flag: &str, bads: &[&str], message: &str) {
+    for bad in bads {
+        let o = dashpose(&["eval", "--sequence", ".", flag, bad]);
+        assert_eq!(o.status.code(), Some(2), "{flag} {bad}");
         let e = stderr(&o);
-        assert!(
-            e.contains("--ratio must be in (0, 1]"),
-            "--ratio {bad}: {e}"
-        );
+        assert!(e.contains(message), "{flag} {bad}: {e}");
         assert_eq!(e.trim().lines().count(), 1, "one-line error: {e}");
     }
+}
+
+#[test]
+fn eval_refuses_a_ratio_outside_zero_to_one() {
+    assert_eval_refuses("--ratio", &["0", "1.5", "NaN"], "--ratio must be in (0, 1]");
+}
+
+#[test]
+fn eval_refuses_a_non_positive_ransac_threshold() {
+    assert_eval_refuses(
+        "--ransac-threshold",
+        &["0", "inf", "NaN"],
+        "--ransac-threshold must be a positive number of pixels",
+    );
 }
