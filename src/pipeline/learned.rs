@@ -22,7 +22,7 @@ use image::GrayImage;
 
 use super::features::{FeatureExtractor, Features, Keypoint};
 use super::image_io::check_frame_size;
-use super::onnx::{repo_root, OnnxModel, OutputTensor};
+use super::onnx::{model_path, OnnxModel, OutputTensor};
 use super::refine::KeypointPatches;
 use super::PipelineError;
 
@@ -55,10 +55,7 @@ const INPUT_NAME_OUTPUTS: [&str; 2] = ["heatmap", "descriptors"];
 
 /// The model this process uses: `$DASHPOSE_EXTRACTOR_MODEL`, else the committed file.
 pub fn default_model_path() -> PathBuf {
-    match std::env::var_os(MODEL_ENV) {
-        Some(p) if !p.is_empty() => PathBuf::from(p),
-        _ => repo_root().join(MODEL_RELATIVE),
-    }
+    model_path(MODEL_ENV, MODEL_RELATIVE)
 }
 
 /// A read-only view of the dense descriptor map of the last frame, channel-major
@@ -413,9 +410,10 @@ mod tests {
         assert!(f.len() >= 50 && f.len() <= 500, "{} keypoints", f.len());
         assert_eq!(f.descriptors.len(), f.len() * f.descriptor_dim);
         for (i, k) in f.keypoints.iter().enumerate() {
-            let b = BORDER_PX as f32;
+            // Detections start BORDER_PX from the edge; the sub-pixel step moves them ≤ 0.5 px.
+            let b = BORDER_PX as f32 - 0.5;
             assert!(
-                k.x >= b && k.x < 301.0 - b && k.y >= b && k.y < 203.0 - b,
+                k.x >= b && k.x <= 300.0 - b && k.y >= b && k.y <= 202.0 - b,
                 "{k:?}"
             );
             let n: f32 = f.descriptor(i).iter().map(|v| v * v).sum();

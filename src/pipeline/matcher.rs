@@ -28,7 +28,7 @@ use nalgebra::{Matrix3, Point2, Vector3};
 
 use super::features::Features;
 use super::matching::{best_similarities, Match};
-use super::onnx::{repo_root, OnnxModel, OutputTensor};
+use super::onnx::{model_path, OnnxModel, OutputTensor};
 use super::PipelineError;
 use crate::geometry::{Intrinsics, RelativePose};
 
@@ -52,10 +52,7 @@ const MIN_KEYPOINTS: usize = 2;
 
 /// The model this process uses: `$DASHPOSE_MATCHER_MODEL`, else the committed file.
 pub fn default_model_path() -> PathBuf {
-    match std::env::var_os(MODEL_ENV) {
-        Some(p) if !p.is_empty() => PathBuf::from(p),
-        _ => repo_root().join(MODEL_RELATIVE),
-    }
+    model_path(MODEL_ENV, MODEL_RELATIVE)
 }
 
 /// One frame's network inputs for its attended keypoints, reused across pairs.

@@ -49,12 +49,18 @@ pub fn repo_root() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
 }
 
+/// `$env` when set and non-empty, else `relative` under the repository root: how every model
+/// file and the runtime library are found.
+pub fn model_path(env: &str, relative: &str) -> PathBuf {
+    match std::env::var_os(env) {
+        Some(p) if !p.is_empty() => PathBuf::from(p),
+        _ => repo_root().join(relative),
+    }
+}
+
 /// The runtime library this process uses: `$DASHPOSE_ORT_LIB`, else the provisioned copy.
 pub fn runtime_library_path() -> PathBuf {
-    match std::env::var_os(ORT_LIB_ENV) {
-        Some(p) if !p.is_empty() => PathBuf::from(p),
-        _ => repo_root().join(ORT_LIB_RELATIVE),
-    }
+    model_path(ORT_LIB_ENV, ORT_LIB_RELATIVE)
 }
 
 /// Loads the library and builds the process-wide environment on first use; later calls return the

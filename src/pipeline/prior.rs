@@ -4,7 +4,7 @@
 //! answer (ablation 0); the service stores it with every pair.
 //!
 //! ```text
-//! frame ─► resize to ~640x192 (aspect kept) ─► extractor.onnx ─► dense map (128, H/8, W/8) ─► PriorMap (per frame, stored)
+//! frame ─► resize to ~640x192 (aspect kept) ─► regressor-backbone.onnx ─► dense map (128, H/8, W/8) ─► PriorMap (per frame, stored)
 //! PriorMap a, PriorMap b ─► correlation S_c (5, H/8, W/8) ─► regressor.onnx ─► unit quaternion + unit t ─► prior T_b_a
 //! ```
 //!
@@ -22,8 +22,8 @@ use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 use super::correlation::{correlation_map, CorrelationScratch, CELL_PX, CHANNELS};
 use super::features::{Features, PriorMap};
-use super::learned::{self, LearnedExtractor};
-use super::onnx::{repo_root, OnnxModel, OutputTensor};
+use super::learned::LearnedExtractor;
+use super::onnx::{model_path, OnnxModel, OutputTensor};
 use super::PipelineError;
 use crate::geometry::{Intrinsics, RelativePose};
 
@@ -31,6 +31,13 @@ use crate::geometry::{Intrinsics, RelativePose};
 pub const MODEL_ENV: &str = "DASHPOSE_REGRESSOR_MODEL";
 /// The committed model, relative to the repository root.
 pub const MODEL_RELATIVE: &str = "models/regressor.onnx";
+/// Environment variable that overrides the path of the extractor whose dense maps the regressor
+/// reads.
+pub const BACKBONE_ENV: &str = "DASHPOSE_REGRESSOR_BACKBONE_MODEL";
+/// The extractor the regressor was trained on, relative to the repository root. It is its own
+/// file, not `models/extractor.onnx`: the keypoint extractor can be retrained and shipped without
+/// retraining the regressor, whose correlation input would change with the maps.
+pub const BACKBONE_RELATIVE: &str = "models/regressor-backbone.onnx";
 /// Pixels of the regressor's input frame (640 x 192, KITTI's aspect at width 640).
 pub const INPUT_PIXELS: f64 = 640.0 * 192.0;
 /// Smallest input side, pixels (two cells).
@@ -39,10 +46,13 @@ const OUTPUT_NAMES: [&str; 2] = ["quat", "trans"];
 
 /// The regressor model this process uses: `$DASHPOSE_REGRESSOR_MODEL`, else the committed file.
 pub fn default_model_path() -> PathBuf {
-    match std::env::var_os(MODEL_ENV) {
-        Some(p) if !p.is_empty() => PathBuf::from(p),
-        _ => repo_root().join(MODEL_RELATIVE),
-    }
+    model_path(MODEL_ENV, MODEL_RELATIVE)
+}
+
+/// The regressor's dense-map extractor: `$DASHPOSE_REGRESSOR_BACKBONE_MODEL`, else the committed
+/// file.
+pub fn default_backbone_path() -> PathBuf {
+    model_path(BACKBONE_ENV, BACKBONE_RELATIVE)
 }
 
 /// The regressor's input size for a `width x height` frame: about [`INPUT_PIXELS`], aspect
@@ -81,9 +91,9 @@ pub struct MotionPrior {
 }
 
 impl MotionPrior {
-    /// Opens the default extractor and regressor models.
+    /// Opens the default backbone and regressor models.
     pub fn new() -> Result<Self, PipelineError> {
-        Self::from_models(&learned::default_model_path(), &default_model_path())
+        Self::from_models(&default_backbone_path(), &default_model_path())
     }
 
     pub fn from_models(extractor: &Path, regressor: &Path) -> Result<Self, PipelineError> {

@@ -23,7 +23,7 @@ use nalgebra::{Matrix3, Point2};
 
 use super::features::Features;
 use super::matching::Match;
-use super::onnx::{repo_root, OnnxError, OnnxModel, OutputTensor};
+use super::onnx::{model_path, OnnxError, OnnxModel, OutputTensor};
 use rayon::prelude::*;
 
 use crate::geometry::ransac::{merge_chunks, Consensus, Estimator, InlierCount, Score};
@@ -58,10 +58,7 @@ const OUTPUT_NAMES: [&str; 1] = ["logits"];
 
 /// The scorer model this process uses: `$DASHPOSE_SCORER_MODEL`, else the committed file.
 pub fn default_model_path() -> PathBuf {
-    match std::env::var_os(MODEL_ENV) {
-        Some(p) if !p.is_empty() => PathBuf::from(p),
-        _ => repo_root().join(MODEL_RELATIVE),
-    }
+    model_path(MODEL_ENV, MODEL_RELATIVE)
 }
 
 /// How the final hypothesis is chosen from the top-100 batch.

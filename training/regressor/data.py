@@ -10,7 +10,9 @@ Pipeline (every step seeded, so a rerun gives the same files):
   2. Every frame is resized to the regressor's input geometry (`input_size`: about 640x192 pixels,
      aspect kept, sides multiples of 8; intrinsics scaled per axis) and, a second time,
      degraded with the extractor's dashcam degradations (blur, noise, JPEG).
-  3. The project's extractor (`models/extractor.onnx`) gives each frame its dense 1/8 descriptor map.
+  3. The regressor's backbone (`models/regressor-backbone.onnx`, the extractor it was trained on;
+     the keypoint extractor `models/extractor.onnx` may be newer) gives each frame its dense 1/8
+     descriptor map.
   4. For pairs (i, i+g), GAPS_PER_FRAME gaps g drawn per frame from 5..13 as the paper, in both
      directions (stored forward in time first, then reversed; train.py uses the forward ones) and
      for both the clean and the degraded frames: the correlation map S_c = [u, v, u', v', r]
@@ -112,7 +114,7 @@ def render(dashpose: str, seg, out_dir: str) -> None:
 
 
 class DenseExtractor:
-    """The dense 1/8 descriptor map of `models/extractor.onnx` (the same model the Rust side runs)."""
+    """The dense 1/8 descriptor map of the backbone (the same model the Rust prior runs)."""
 
     def __init__(self, path: str, threads: int = 2):
         import onnxruntime as ort
@@ -169,7 +171,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default="runs/regressor-data")
     ap.add_argument("--dashpose", default=os.path.join(repo_root(), "target", "release", "dashpose"))
-    ap.add_argument("--extractor", default=os.path.join(repo_root(), "models", "extractor.onnx"))
+    ap.add_argument("--extractor", default=os.path.join(repo_root(), "models", "regressor-backbone.onnx"))
     a = ap.parse_args()
     os.makedirs(a.out, exist_ok=True)
     extractor = DenseExtractor(a.extractor)
