@@ -207,43 +207,44 @@ impl Features {
     }
 }
 
+/// The next `n` bytes of `rest`, which moves past them; an error names `what` needed them.
+fn take<'a>(rest: &mut &'a [u8], n: usize, what: &str) -> Result<&'a [u8], PipelineError> {
+    let available = rest.len();
+    let (head, tail) = rest.split_at_checked(n).ok_or_else(|| {
+        PipelineError::CorruptFeatures(format!("{what} needs {n} bytes, found {available}"))
+    })?;
+    *rest = tail;
+    Ok(head)
+}
+
+/// The next little-endian u32 of `rest`, as a size.
+fn take_u32(rest: &mut &[u8], what: &str) -> Result<usize, PipelineError> {
+    let b = take(rest, 4, what)?;
+    Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
+}
+
 /// A section's u32 presence flag (0 or 1); `rest` moves past it.
 fn read_flag(rest: &mut &[u8]) -> Result<bool, PipelineError> {
-    let corrupt = |why: String| PipelineError::CorruptFeatures(why);
-    let (head, tail) = rest
-        .split_at_checked(4)
-        .ok_or_else(|| corrupt("section flag truncated".into()))?;
-    *rest = tail;
-    match u32::from_le_bytes([head[0], head[1], head[2], head[3]]) {
+    match take_u32(rest, "section flag")? {
         0 => Ok(false),
         1 => Ok(true),
-        v => Err(corrupt(format!("section flag {v} (expected 0 or 1)"))),
+        v => Err(PipelineError::CorruptFeatures(format!(
+            "section flag {v} (expected 0 or 1)"
+        ))),
     }
 }
 
 /// The map section: dim, rows, cols (u32) and `dim * rows * cols` f16; `rest` moves past it.
 fn read_prior_map(rest: &mut &[u8]) -> Result<PriorMap, PipelineError> {
-    let corrupt = |why: String| PipelineError::CorruptFeatures(why);
-    let (head, tail) = rest
-        .split_at_checked(12)
-        .ok_or_else(|| corrupt("prior map header truncated".into()))?;
-    let header: Vec<usize> = head
-        .chunks_exact(4)
-        .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]) as usize)
-        .collect();
-    let (dim, rows, cols) = (header[0], header[1], header[2]);
+    let dim = take_u32(rest, "prior map header")?;
+    let rows = take_u32(rest, "prior map header")?;
+    let cols = take_u32(rest, "prior map header")?;
     let bytes = dim
         .checked_mul(rows)
         .and_then(|n| n.checked_mul(cols))
         .and_then(|n| n.checked_mul(2))
-        .ok_or_else(|| corrupt("prior map sizes overflow".into()))?;
-    let (values, tail) = tail.split_at_checked(bytes).ok_or_else(|| {
-        corrupt(format!(
-            "prior map of {dim}x{rows}x{cols} needs {bytes} bytes, found {}",
-            tail.len()
-        ))
-    })?;
-    *rest = tail;
+        .ok_or_else(|| PipelineError::CorruptFeatures("prior map sizes overflow".into()))?;
+    let values = take(rest, bytes, &format!("prior map of {dim}x{rows}x{cols}"))?;
     let data = values
         .chunks_exact(2)
         .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
@@ -258,22 +259,12 @@ fn read_prior_map(rest: &mut &[u8]) -> Result<PriorMap, PipelineError> {
 
 /// The patch section: side (u32) and `count * side²` bytes; `rest` moves past it.
 fn read_patches(rest: &mut &[u8], count: usize) -> Result<KeypointPatches, PipelineError> {
-    let corrupt = |why: String| PipelineError::CorruptFeatures(why);
-    let (head, tail) = rest
-        .split_at_checked(4)
-        .ok_or_else(|| corrupt("patch header truncated".into()))?;
-    let side = u32::from_le_bytes([head[0], head[1], head[2], head[3]]) as usize;
+    let side = take_u32(rest, "patch header")?;
     let bytes = side
         .checked_mul(side)
         .and_then(|n| n.checked_mul(count))
-        .ok_or_else(|| corrupt("patch sizes overflow".into()))?;
-    let (data, tail) = tail.split_at_checked(bytes).ok_or_else(|| {
-        corrupt(format!(
-            "{count} patches of {side}x{side} need {bytes} bytes, found {}",
-            tail.len()
-        ))
-    })?;
-    *rest = tail;
+        .ok_or_else(|| PipelineError::CorruptFeatures("patch sizes overflow".into()))?;
+    let data = take(rest, bytes, &format!("{count} patches of {side}x{side}"))?;
     Ok(KeypointPatches {
         side,
         data: data.to_vec(),

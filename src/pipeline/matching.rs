@@ -290,6 +290,19 @@ fn similarity_block(block: &[f32], rows: usize, b: &[f32], n_b: usize, d: usize,
     }
 }
 
+/// Test matches pairing keypoint i of A with keypoint i of B, i < n, at distance 0.
+#[cfg(test)]
+pub(crate) fn identity_matches(n: u32) -> Vec<Match> {
+    (0..n)
+        .map(|i| Match {
+            a: i,
+            b: i,
+            distance: 0.0,
+            confidence: 1.0,
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -418,14 +431,7 @@ mod tests {
             &[(0.0, 12.0), (5.0, 25.0), (9.0, 40.0)],
             &[unit(0.0), unit(90.0), unit(180.0)],
         );
-        let matches: Vec<Match> = (0..3)
-            .map(|i| Match {
-                a: i,
-                b: i,
-                distance: 0.0,
-                confidence: 1.0,
-            })
-            .collect();
+        let matches = identity_matches(3);
         // Line distances 2, 5, 10 px: median 5 -> band 15 px.
         let band = adaptive_band_px(&a, &b, &matches, &horizontal_f());
         assert!((band - BAND_PER_MEDIAN * 5.0).abs() < 1e-4, "{band}");

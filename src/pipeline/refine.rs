@@ -187,6 +187,7 @@ fn ncc_peak(patch_a: &[u8], patch_b: &[u8]) -> Option<(f64, f64)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::pipeline::matching::identity_matches;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -253,23 +254,20 @@ mod tests {
                 .map(|&(x, y)| keypoint(x + sx as f32 + 2.0, y + sy as f32 - 2.0))
                 .collect(),
         );
-        let matches: Vec<Match> = (0..3)
-            .map(|i| Match {
-                a: i,
-                b: i,
-                distance: 0.0,
-                confidence: 1.0,
-            })
-            .collect();
-        let (pa, pb) = matched_points(&a, &b, &matches, true);
-        for (p, q) in pa.iter().zip(&pb) {
-            let err = ((q.x - p.x - sx).powi(2) + (q.y - p.y - sy).powi(2)).sqrt();
+        let matches = identity_matches(3);
+        // Distance of each B point from A's point moved by the true shift.
+        let errors = |refine: bool| -> Vec<f64> {
+            let (pa, pb) = matched_points(&a, &b, &matches, refine);
+            pa.iter()
+                .zip(&pb)
+                .map(|(p, q)| ((q.x - p.x - sx).powi(2) + (q.y - p.y - sy).powi(2)).sqrt())
+                .collect()
+        };
+        for err in errors(true) {
             // Parabola peaks are biased by up to a few tenths of a pixel at fractional shifts.
-            assert!(err < 0.5, "refined error {err:.3} px at {p:?}");
+            assert!(err < 0.5, "refined error {err:.3} px");
         }
-        let (_, raw) = matched_points(&a, &b, &matches, false);
-        for (p, q) in pa.iter().zip(&raw) {
-            let err = ((q.x - p.x - sx).powi(2) + (q.y - p.y - sy).powi(2)).sqrt();
+        for err in errors(false) {
             assert!(
                 err > 2.5,
                 "unrefined points keep the detector's 2.8 px error, got {err}"
@@ -286,14 +284,7 @@ mod tests {
             with_patches(&flat, kps.clone()),
             with_patches(&textured, kps.clone()),
         );
-        let matches: Vec<Match> = (0..2)
-            .map(|i| Match {
-                a: i,
-                b: i,
-                distance: 0.0,
-                confidence: 1.0,
-            })
-            .collect();
+        let matches = identity_matches(2);
         let detected: Vec<_> = kps
             .iter()
             .map(|k| Point2::new(k.x as f64, k.y as f64))
