@@ -264,7 +264,8 @@ pub struct MatchesView {
     pub frames: [u32; 2],
     /// `[x, y]` pixels in frame i.
     pub keypoints_i: Vec<[f32; 2]>,
-    /// `[x, y]` pixels in frame j.
+    /// `[x, y]` pixels in frame j, where the pose was fitted to them: for learned features each
+    /// match's position re-localised by normalised cross-correlation, else the keypoint.
     pub keypoints_j: Vec<[f32; 2]>,
     /// `[index into keypoints_i, index into keypoints_j]`.
     pub matches: Vec<[u32; 2]>,
