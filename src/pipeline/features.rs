@@ -143,14 +143,11 @@ impl Features {
             Some(m) if m == BLOB_MAGIC_V1 => 1,
             _ => return Err(corrupt("missing DPFEAT03 (or DPFEAT02, DPFEAT01) header")),
         };
-        let word_at = |offset: usize| -> Option<u32> {
-            let b = bytes.get(offset..offset + 4)?;
-            Some(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-        };
-        let truncated = || corrupt(&format!("truncated at {} bytes", bytes.len()));
-        let word = |i: usize| word_at(8 + 4 * i).ok_or_else(truncated);
-        let (width, height, count, dim) =
-            (word(0)?, word(1)?, word(2)? as usize, word(3)? as usize);
+        let mut header = &bytes[8..];
+        let width = take_u32(&mut header, "header")? as u32;
+        let height = take_u32(&mut header, "header")? as u32;
+        let count = take_u32(&mut header, "header")?;
+        let dim = take_u32(&mut header, "header")?;
         let floats = count
             .checked_mul(KEYPOINT_FLOATS + dim)
             .ok_or_else(|| corrupt("counts overflow"))?;
