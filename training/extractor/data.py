@@ -59,8 +59,8 @@ def decode_videos(frames_dir: str) -> None:
         )
 
 
-def load_frames(frames_dir: str, split: str) -> list:
-    """Grayscale uint8 frames of `split` ('train' or 'val')."""
+def frame_paths(frames_dir: str, split: str) -> list:
+    """Image files of `split` ('train' or 'val'): video frames (decoded on first use) and ScanNet."""
     assert split in ("train", "val")
     decode_videos(frames_dir)
     paths = []
@@ -73,7 +73,12 @@ def load_frames(frames_dir: str, split: str) -> list:
     paths += scannet[:-VAL_SCANNET] if split == "train" else scannet[-VAL_SCANNET:]
     if not scannet or len(videos()) != 3:
         raise FileNotFoundError(f"training data incomplete under {data_root()} (set DASHPOSE_DATA)")
-    frames = [cv2.imread(p, cv2.IMREAD_GRAYSCALE) for p in paths]
+    return paths
+
+
+def load_frames(frames_dir: str, split: str) -> list:
+    """Grayscale uint8 frames of `split` ('train' or 'val')."""
+    frames = [cv2.imread(p, cv2.IMREAD_GRAYSCALE) for p in frame_paths(frames_dir, split)]
     return [f for f in frames if f is not None]
 
 

@@ -1,7 +1,7 @@
 """Losses: 65-way cell cross-entropy for the detector, dense contrastive loss for descriptors.
 
-Descriptor loss, per pair: anchors are A's repeatable teacher keypoints plus random points whose
-warp lands in B. Each anchor's descriptor (bilinear from A's 1/8 map) must pick its exact warped
+Descriptor loss, per pair: anchors are A's repeatable teacher keypoints plus random points that
+land in B (through the homography, or the depth and pose of a synthetic 3D pair). Each anchor's descriptor (bilinear from A's 1/8 map) must pick its exact warped
 location in B (bilinear from B's map) out of all of B's cells, and vice versa; cells whose centre
 lies within NEG_EXCLUSION_PX of the true location are not negatives. Cross-entropy over
 similarities / TEMPERATURE, both directions.
@@ -50,20 +50,26 @@ def one_way(anchor: torch.Tensor, positive: torch.Tensor, dense: torch.Tensor, p
     return F.cross_entropy(logits, torch.zeros(len(anchor), dtype=torch.long, device=anchor.device))
 
 
-def descriptor_loss(desc_a, desc_b, H, kp_a, n_random: int, gen: torch.Generator):
-    """Mean over the batch; kp_a is a list of (N_i, 2) tensors, H a (B, 3, 3) tensor (x_B ~ H x_A)."""
+def homography_correspondences(H: torch.Tensor, kp_a: torch.Tensor, n_random: int, img_w: int, img_h: int,
+                               gen: torch.Generator):
+    """Anchors of a homographic pair (x_B ~ H x_A): A's teacher keypoints plus up to n_random
+    uniform points whose warp lands in B, and where each lands in B."""
+    rnd = torch.rand(n_random * 3, 2, generator=gen) * torch.tensor([img_w - 1.0, img_h - 1.0])
+    wr = warp(H, rnd)
+    ok = (wr[:, 0] >= 0) & (wr[:, 0] <= img_w - 1) & (wr[:, 1] >= 0) & (wr[:, 1] <= img_h - 1)
+    pa = torch.cat([kp_a, rnd[ok][:n_random]], dim=0)
+    return pa, warp(H, pa)
+
+
+def descriptor_loss(desc_a, desc_b, pa_list, pb_list):
+    """Mean over the batch; pa_list[i] (N_i, 2) are pixels of A, pb_list[i] the same points in B."""
     bsz, d, h, w = desc_a.shape
     centres = cell_centres(h, w, desc_a.device)
-    img_w, img_h = w * CELL, h * CELL
     losses, accs = [], []
     for i in range(bsz):
-        rnd = torch.rand(n_random * 3, 2, generator=gen) * torch.tensor([img_w - 1.0, img_h - 1.0])
-        wr = warp(H[i], rnd)
-        ok = (wr[:, 0] >= 0) & (wr[:, 0] <= img_w - 1) & (wr[:, 1] >= 0) & (wr[:, 1] <= img_h - 1)
-        pa = torch.cat([kp_a[i], rnd[ok][:n_random]], dim=0)
+        pa, pb = pa_list[i], pb_list[i]
         if len(pa) < 8:
             continue
-        pb = warp(H[i], pa)
         da, db = sample_desc(desc_a[i], pa), sample_desc(desc_b[i], pb)
         dense_a, dense_b = desc_a[i].reshape(d, -1), desc_b[i].reshape(d, -1)
         losses.append(0.5 * (one_way(da, db, dense_b, pb, centres) + one_way(db, da, dense_a, pa, centres)))

@@ -19,8 +19,9 @@ import torch
 
 from .data import load_frames, make_pair, warp_points
 from .infer import extract, mutual_nn
-from .losses import descriptor_loss, detector_loss
+from .losses import descriptor_loss, detector_loss, homography_correspondences
 from .model import Extractor
+from .synthetic import load_sequences, make_synthetic_pair
 
 VAL_PAIRS = 48
 VAL_SEED = 12345
@@ -28,16 +29,34 @@ VAL_MAX_KP = 500
 MATCH_PX = 3.0
 
 
-def batch(rng, frames, n, h, w, strength):
-    pairs = [make_pair(rng, frames, h, w, strength) for _ in range(n)]
+ANCHOR_KEYPOINTS = 256  # teacher keypoints per pair in the descriptor loss (plus random points)
+
+
+def batch(rng, gen, frames, seqs, synthetic_share, n, h, w, strength, n_random):
+    """n training pairs: homographic pairs of real frames, and with probability synthetic_share
+    each a 3D-motion pair of the synthetic sequences `seqs`. With synthetic_share 0 no extra random
+    number is drawn, so the homographic-only recipe sees the data it always saw."""
+    synthetic = [synthetic_share > 0 and rng.uniform() < synthetic_share for _ in range(n)]
+    pairs = [make_synthetic_pair(rng, seqs, h, w, strength, n_random) if s else make_pair(rng, frames, h, w, strength)
+             for s in synthetic]
     img = lambda k: torch.from_numpy(np.stack([p[k] for p in pairs])).float()[:, None] / 255.0
+    pa, pb = [], []
+    for p in pairs:
+        if "H" in p:
+            a, b = homography_correspondences(torch.from_numpy(p["H"]), torch.from_numpy(p["kp_a"][:ANCHOR_KEYPOINTS]),
+                                              n_random, w, h, gen)
+        else:
+            a = torch.from_numpy(np.r_[p["kp_a"][:ANCHOR_KEYPOINTS], p["rnd_a"]])
+            b = torch.from_numpy(np.r_[p["kp_b"][:ANCHOR_KEYPOINTS], p["rnd_b"]])
+        pa.append(a), pb.append(b)
     return {
         "a": img("a"),
         "b": img("b"),
-        "H": torch.from_numpy(np.stack([p["H"] for p in pairs])),
         "label_a": torch.from_numpy(np.stack([p["label_a"] for p in pairs])),
         "label_b": torch.from_numpy(np.stack([p["label_b"] for p in pairs])),
-        "kp_a": [torch.from_numpy(p["kp_a"][:256]) for p in pairs],
+        "pa": pa,
+        "pb": pb,
+        "synthetic": sum(synthetic),
     }
 
 
@@ -74,6 +93,9 @@ def main():
     ap.add_argument("--desc-weight", type=float, default=1.0)
     ap.add_argument("--random-points", type=int, default=128)
     ap.add_argument("--val-every", type=int, default=250)
+    ap.add_argument("--synthetic-share", type=float, default=0.0,
+                    help="probability that a pair is a 3D-motion pair of `dashpose synth` sequences")
+    ap.add_argument("--synthetic-dir", default="runs/synth", help="rendered once, reused (extractor.synthetic)")
     # One thread: on the shared 2-core machine (load ~7, nice 19) a 2-thread step measured 3-4x
     # slower than a 1-thread step, because every parallel region waits for a descheduled thread.
     ap.add_argument("--threads", type=int, default=1)
@@ -86,9 +108,11 @@ def main():
     os.makedirs(args.run_dir, exist_ok=True)
     train_frames = load_frames(args.frames_dir, "train")
     val_frames = load_frames(args.frames_dir, "val")
+    seqs = load_sequences(args.synthetic_dir, args.frames_dir) if args.synthetic_share > 0 else []
     vrng = np.random.default_rng(VAL_SEED)
     val_pairs = [make_pair(vrng, val_frames, args.height, args.width) for _ in range(VAL_PAIRS)]
-    print(f"train frames {len(train_frames)}, val frames {len(val_frames)}", flush=True)
+    print(f"train frames {len(train_frames)}, val frames {len(val_frames)}, synthetic sequences {len(seqs)}",
+          flush=True)
 
     net = Extractor()
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
@@ -122,13 +146,14 @@ def main():
         gen = torch.Generator().manual_seed(args.seed * 1_000_003 + step)
         # Degradation strength ramps in over the first 500 steps: clean structure first.
         strength = min(1.0, 0.3 + step / 500)
-        b = batch(rng, train_frames, args.batch, args.height, args.width, strength)
+        b = batch(rng, gen, train_frames, seqs, args.synthetic_share, args.batch, args.height, args.width, strength,
+                  args.random_points)
         for g in opt.param_groups:
             g["lr"] = lr_at(step)
         logits, desc = net(torch.cat([b["a"], b["b"]]))
         n = args.batch
         l_det = detector_loss(logits, torch.cat([b["label_a"], b["label_b"]]))
-        l_desc, acc = descriptor_loss(desc[:n], desc[n:], b["H"], b["kp_a"], args.random_points, gen)
+        l_desc, acc = descriptor_loss(desc[:n], desc[n:], b["pa"], b["pb"])
         loss = l_det + args.desc_weight * l_desc
         opt.zero_grad()
         loss.backward()
