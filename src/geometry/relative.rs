@@ -27,6 +27,14 @@ const FINAL_MAX_ITERATIONS: usize = 100;
 /// Median rotation-compensated displacement of the inliers below which the translation direction
 /// is unreliable (≈ 3× the 0.5 px noise of the synthetic scenes; real forward motion gives ~10 px).
 pub const LOW_PARALLAX_PX: f64 = 1.5;
+/// The scoring cheirality gate judges only rays whose parallax angle (sine) exceeds this many
+/// inlier thresholds over the focal length: below it, whether the triangulated point lies in
+/// front is decided by the noise (a far point's rays are parallel), and gating such true inliers
+/// drops about half of them at random. One value, 2 (≈ two noise levels), set by reasoning, not a
+/// grid; on the held-out synthetic renders it raised the learned pipeline's mean AUC@5 from 0.853
+/// to 0.865 (clean sequences level) and left SIFT correspondences level (README "Learned
+/// extractor").
+const GATE_MIN_PARALLAX_THRESHOLDS: f64 = 2.0;
 
 /// Pixel correspondences between views a and b with their intrinsics, validated once. Keeps
 /// pixel coordinates as separate arrays (the Sampson loop vectorises) and unit bearings (solvers).
@@ -172,6 +180,8 @@ pub struct RelativePoseEstimator<'a> {
     sample: MinimalSample,
     /// Squared inlier threshold (px²) of the cheirality gate in `residuals_sq`.
     threshold_sq: f64,
+    /// Sine of the smallest ray parallax the gate judges ([`GATE_MIN_PARALLAX_THRESHOLDS`]).
+    gate_min_parallax_sin: f64,
     lo_indices: Vec<usize>,
     lo_residuals: Vec<f64>,
 }
@@ -183,6 +193,8 @@ impl<'a> RelativePoseEstimator<'a> {
             data,
             sample,
             threshold_sq: threshold_px * threshold_px,
+            gate_min_parallax_sin: GATE_MIN_PARALLAX_THRESHOLDS * threshold_px
+                / data.intrinsics().1.fx,
             lo_indices: Vec::with_capacity(data.len()),
             lo_residuals: Vec::with_capacity(data.len()),
         }
@@ -240,10 +252,14 @@ impl Estimator for RelativePoseEstimator<'_> {
             .sampson_distances_sq(&model.essential, residuals_sq);
         // Cheirality gate (as PoseLib's scoring): a correspondence within the threshold that
         // triangulates behind a camera is an outlier. In forward motion about half of the wrong
-        // matches near an epipolar line fall behind; counting them skews scores and LO.
+        // matches near an epipolar line fall behind; counting them skews scores and LO. Rays
+        // too close to parallel to tell are not judged (`gate_min_parallax_sin`).
         let (ba, bb) = self.data.bearings();
         for (i, r) in residuals_sq.iter_mut().enumerate() {
-            if *r < self.threshold_sq && !in_front(&model.pose, &ba[i], &bb[i]) {
+            if *r < self.threshold_sq
+                && !in_front(&model.pose, &ba[i], &bb[i])
+                && (model.pose.rotation * ba[i]).cross(&bb[i]).norm() >= self.gate_min_parallax_sin
+            {
                 *r = f64::INFINITY;
             }
         }
@@ -513,6 +529,7 @@ fn median_parallax_px(
 mod tests {
     use super::*;
     use crate::geometry::synthetic::{planar_scene, street_scene, SceneOptions};
+    use nalgebra::Rotation3;
 
     fn solve(
         p: &crate::geometry::synthetic::SyntheticProblem,
@@ -555,6 +572,39 @@ mod tests {
                 assert!(!report.low_parallax);
             }
         }
+    }
+
+    #[test]
+    fn the_scoring_gate_judges_only_rays_with_parallax() {
+        // Forward motion (x_b = x_a - (0, 0, 1)): the epipole is the image centre and every
+        // correspondence on the horizontal line through it has Sampson distance 0.
+        let k = Intrinsics::new(700.0, 700.0, 320.0, 240.0);
+        let pose = RelativePose::new(Rotation3::identity(), Vector3::new(0.0, 0.0, -1.0));
+        let model = EssentialModel {
+            essential: pose.essential(),
+            pose,
+        };
+        let pa = [(420.0, 240.0), (420.0, 240.0), (520.0, 240.0)];
+        let pb = [
+            (440.0, 240.0), // moves away from the epipole: in front
+            (400.0, 240.0), // moves 20 px towards it: behind, with clear parallax
+            (519.9, 240.0), // 0.1 px towards it: behind only within the noise (far point)
+        ];
+        let points = |p: &[(f64, f64)]| {
+            p.iter()
+                .map(|&(x, y)| Point2::new(x, y))
+                .collect::<Vec<_>>()
+        };
+        let data = Correspondences::new(&points(&pa), &points(&pb), &k, &k).unwrap();
+        let estimator = RelativePoseEstimator::new(&data, MinimalSample::FivePoint, 1.0);
+        let mut r = [0.0; 3];
+        estimator.residuals_sq(&model, &mut r);
+        assert!(r[0] < 1e-9, "in front: {r:?}");
+        assert!(
+            r[1].is_infinite(),
+            "behind with parallax is an outlier: {r:?}"
+        );
+        assert!(r[2] < 1e-9, "a far point is not judged: {r:?}");
     }
 
     #[test]
