@@ -27,14 +27,6 @@ const FINAL_MAX_ITERATIONS: usize = 100;
 /// Median rotation-compensated displacement of the inliers below which the translation direction
 /// is unreliable (≈ 3× the 0.5 px noise of the synthetic scenes; real forward motion gives ~10 px).
 pub const LOW_PARALLAX_PX: f64 = 1.5;
-/// The scoring cheirality gate judges only rays whose parallax angle (sine) exceeds this many
-/// inlier thresholds over the focal length: below it, whether the triangulated point lies in
-/// front is decided by the noise (a far point's rays are parallel), and gating such true inliers
-/// drops about half of them at random. One value, 2 (≈ two noise levels), set by reasoning, not a
-/// grid; on the held-out synthetic renders it raised the learned pipeline's mean AUC@5 from 0.853
-/// to 0.865 (clean sequences level) and left SIFT correspondences level (README "Learned
-/// extractor").
-const GATE_MIN_PARALLAX_THRESHOLDS: f64 = 2.0;
 
 /// Pixel correspondences between views a and b with their intrinsics, validated once. Keeps
 /// pixel coordinates as separate arrays (the Sampson loop vectorises) and unit bearings (solvers).
@@ -180,7 +172,8 @@ pub struct RelativePoseEstimator<'a> {
     sample: MinimalSample,
     /// Squared inlier threshold (px²) of the cheirality gate in `residuals_sq`.
     threshold_sq: f64,
-    /// Sine of the smallest ray parallax the gate judges ([`GATE_MIN_PARALLAX_THRESHOLDS`]).
+    /// Sine of the smallest ray parallax the gate judges (0: every ray; see
+    /// [`Self::with_gate_min_parallax`]).
     gate_min_parallax_sin: f64,
     lo_indices: Vec<usize>,
     lo_residuals: Vec<f64>,
@@ -193,11 +186,19 @@ impl<'a> RelativePoseEstimator<'a> {
             data,
             sample,
             threshold_sq: threshold_px * threshold_px,
-            gate_min_parallax_sin: GATE_MIN_PARALLAX_THRESHOLDS * threshold_px
-                / data.intrinsics().1.fx,
+            gate_min_parallax_sin: 0.0,
             lo_indices: Vec::with_capacity(data.len()),
             lo_residuals: Vec::with_capacity(data.len()),
         }
+    }
+
+    /// The scoring cheirality gate judges only ray pairs whose parallax angle (sine) is at least
+    /// `thresholds` inlier thresholds over the focal length
+    /// ([`RansacOptions::gate_min_parallax_thresholds`]); 0 judges every ray.
+    pub fn with_gate_min_parallax(mut self, thresholds: f64) -> Self {
+        self.gate_min_parallax_sin =
+            thresholds * self.threshold_sq.sqrt() / self.data.intrinsics().1.fx;
+        self
     }
 }
 
@@ -253,7 +254,7 @@ impl Estimator for RelativePoseEstimator<'_> {
         // Cheirality gate (as PoseLib's scoring): a correspondence within the threshold that
         // triangulates behind a camera is an outlier. In forward motion about half of the wrong
         // matches near an epipolar line fall behind; counting them skews scores and LO. Rays
-        // too close to parallel to tell are not judged (`gate_min_parallax_sin`).
+        // too close to parallel to tell may be left unjudged (`with_gate_min_parallax`).
         let (ba, bb) = self.data.bearings();
         for (i, r) in residuals_sq.iter_mut().enumerate() {
             if *r < self.threshold_sq
@@ -344,7 +345,8 @@ pub fn estimate_relative_pose_with<C: Consensus<EssentialModel>>(
         });
     }
     let threshold_sq = options.threshold_px * options.threshold_px;
-    let mut estimator = RelativePoseEstimator::new(data, options.sample, options.threshold_px);
+    let mut estimator = RelativePoseEstimator::new(data, options.sample, options.threshold_px)
+        .with_gate_min_parallax(options.gate_min_parallax_thresholds);
     let mut sampler = UniformSampler::new(options.seed);
     let outcome = ransac(
         &mut estimator,
@@ -370,7 +372,8 @@ pub fn relative_pose_hypotheses(
     let first = chunk * BATCH_CHUNK_SAMPLES;
     let samples = BATCH_CHUNK_SAMPLES.min(options.max_iterations.saturating_sub(first));
     let threshold_sq = options.threshold_px * options.threshold_px;
-    let mut estimator = RelativePoseEstimator::new(data, options.sample, options.threshold_px);
+    let mut estimator = RelativePoseEstimator::new(data, options.sample, options.threshold_px)
+        .with_gate_min_parallax(options.gate_min_parallax_thresholds);
     let mut sampler = UniformSampler::new(chunk_seed(options.seed, chunk));
     let (k, t) = (options.top_k, threshold_sq);
     match options.consensus {
@@ -397,7 +400,8 @@ pub fn estimate_from_batch<C: Consensus<EssentialModel>>(
 ) -> Result<RansacReport, GeometryError> {
     options.validate()?;
     let threshold_sq = options.threshold_px * options.threshold_px;
-    let mut estimator = RelativePoseEstimator::new(data, options.sample, options.threshold_px);
+    let mut estimator = RelativePoseEstimator::new(data, options.sample, options.threshold_px)
+        .with_gate_min_parallax(options.gate_min_parallax_thresholds);
     let outcome = finish_batch(
         &mut estimator,
         consensus,
@@ -528,6 +532,7 @@ fn median_parallax_px(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::ransac::LEARNED_GATE_MIN_PARALLAX_THRESHOLDS;
     use crate::geometry::synthetic::{planar_scene, street_scene, SceneOptions};
     use nalgebra::Rotation3;
 
@@ -575,7 +580,7 @@ mod tests {
     }
 
     #[test]
-    fn the_scoring_gate_judges_only_rays_with_parallax() {
+    fn the_scoring_gate_can_skip_rays_without_parallax() {
         // Forward motion (x_b = x_a - (0, 0, 1)): the epipole is the image centre and every
         // correspondence on the horizontal line through it has Sampson distance 0.
         let k = Intrinsics::new(700.0, 700.0, 320.0, 240.0);
@@ -596,9 +601,15 @@ mod tests {
                 .collect::<Vec<_>>()
         };
         let data = Correspondences::new(&points(&pa), &points(&pb), &k, &k).unwrap();
-        let estimator = RelativePoseEstimator::new(&data, MinimalSample::FivePoint, 1.0);
         let mut r = [0.0; 3];
-        estimator.residuals_sq(&model, &mut r);
+        let gate_all = RelativePoseEstimator::new(&data, MinimalSample::FivePoint, 1.0);
+        gate_all.residuals_sq(&model, &mut r);
+        assert!(
+            r[0] < 1e-9 && r[1].is_infinite() && r[2].is_infinite(),
+            "{r:?}"
+        );
+        let gate_parallax = gate_all.with_gate_min_parallax(LEARNED_GATE_MIN_PARALLAX_THRESHOLDS);
+        gate_parallax.residuals_sq(&model, &mut r);
         assert!(r[0] < 1e-9, "in front: {r:?}");
         assert!(
             r[1].is_infinite(),

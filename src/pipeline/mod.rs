@@ -293,14 +293,20 @@ impl Default for PipelineConfig {
 }
 
 impl PipelineConfig {
-    /// The default config with `features` and that stage's matching ratio
-    /// ([`FeatureKind::default_ratio`]); every command and the service start from it.
+    /// The default config with `features`, that stage's matching ratio
+    /// ([`FeatureKind::default_ratio`]) and its RANSAC cheirality gate (learned:
+    /// [`crate::geometry::ransac::LEARNED_GATE_MIN_PARALLAX_THRESHOLDS`]); every command and the
+    /// service start from it.
     pub fn with_features(features: FeatureKind) -> Self {
         let mut config = Self {
             features,
             ..Self::default()
         };
         config.matching.ratio = features.default_ratio();
+        if features == FeatureKind::Learned {
+            config.ransac.gate_min_parallax_thresholds =
+                crate::geometry::ransac::LEARNED_GATE_MIN_PARALLAX_THRESHOLDS;
+        }
         config
     }
 
@@ -543,5 +549,11 @@ mod tests {
         assert_eq!(learned.features, FeatureKind::Learned);
         assert_eq!(learned.matching.ratio, LEARNED_RATIO);
         assert_eq!(guided.matching.ratio, matching::DEFAULT_RATIO);
+        // The parallax-aware cheirality gate is the learned stage's; SIFT keeps PoseLib's.
+        assert_eq!(
+            learned.ransac.gate_min_parallax_thresholds,
+            crate::geometry::ransac::LEARNED_GATE_MIN_PARALLAX_THRESHOLDS
+        );
+        assert_eq!(guided.ransac.gate_min_parallax_thresholds, 0.0);
     }
 }

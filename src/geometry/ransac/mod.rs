@@ -73,7 +73,23 @@ pub struct RansacOptions {
     pub local_optimization: bool,
     /// How many of the best minimal-sample hypotheses to return with their inlier sets (0 = none).
     pub top_k: usize,
+    /// The relative-pose scoring's cheirality gate judges only ray pairs whose parallax angle
+    /// (sine) is at least this many inlier thresholds over the focal length; 0 (the default, as
+    /// PoseLib) judges every ray. See [`LEARNED_GATE_MIN_PARALLAX_THRESHOLDS`].
+    #[serde(default)]
+    pub gate_min_parallax_thresholds: f64,
 }
+
+/// [`RansacOptions::gate_min_parallax_thresholds`] of the learned feature stage. A far point's two
+/// rays are close to parallel, so whether it triangulates in front is decided by the keypoint
+/// noise, and gating such true inliers drops about half of them at random; learned keypoints
+/// (even NCC-refined) are noisier than SIFT's (held-out MMA@1 0.70 against 0.80). One value, 2
+/// (≈ two noise levels), set by that reasoning, not a grid. On the eight held-out synthetic renders
+/// (`bench/extractor_heldout.py`) it raised the learned pipeline's mean AUC@5 from 0.853 to 0.865
+/// with the clean renders level. SIFT keeps 0: the geometry core's PoseLib comparison on
+/// synthetic street scenes with outliers lost up to 0.03 AUC@5 with it (README "Learned
+/// extractor").
+pub const LEARNED_GATE_MIN_PARALLAX_THRESHOLDS: f64 = 2.0;
 
 /// Default sample count cap (PoseLib's is 100 000; 10 000 covers 60 % outliers at 0.9999).
 pub const DEFAULT_MAX_ITERATIONS: usize = 10_000;
@@ -92,6 +108,7 @@ impl Default for RansacOptions {
             consensus: ConsensusKind::Msac,
             local_optimization: true,
             top_k: 0,
+            gate_min_parallax_thresholds: 0.0,
         }
     }
 }
@@ -103,6 +120,12 @@ impl RansacOptions {
         if !self.threshold_px.is_finite() || self.threshold_px <= 0.0 {
             return Err(InvalidOptions {
                 reason: "threshold_px must be finite and positive",
+            });
+        }
+        if !self.gate_min_parallax_thresholds.is_finite() || self.gate_min_parallax_thresholds < 0.0
+        {
+            return Err(InvalidOptions {
+                reason: "gate_min_parallax_thresholds must be finite and not negative",
             });
         }
         if self.confidence.is_nan() || self.confidence <= 0.0 || self.confidence >= 1.0 {
