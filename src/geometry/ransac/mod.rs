@@ -86,9 +86,9 @@ pub struct RansacOptions {
 /// (even NCC-refined) are noisier than SIFT's (held-out MMA@1 0.70 against 0.80). One value, 2
 /// (≈ two noise levels), set by that reasoning, not a grid. On the eight held-out synthetic renders
 /// (`bench/extractor_heldout.py`) it raised the learned pipeline's mean AUC@5 from 0.853 to 0.865
-/// with the clean renders level. SIFT keeps 0: the geometry core's PoseLib comparison on
-/// synthetic street scenes with outliers lost up to 0.03 AUC@5 with it (README "Learned
-/// extractor").
+/// with the clean renders level. SIFT keeps 0: with 2 for every stage, the geometry core's PoseLib
+/// comparison on synthetic street scenes lost 0.023 AUC@5 at 2000 points / 60 % outliers over 5
+/// seeds (README "Learned extractor").
 pub const LEARNED_GATE_MIN_PARALLAX_THRESHOLDS: f64 = 2.0;
 
 /// Default sample count cap (PoseLib's is 100 000; 10 000 covers 60 % outliers at 0.9999).
