@@ -57,6 +57,10 @@ pub struct Args {
     /// (`pipeline/refine.rs`; it runs only with learned features, which carry patches).
     #[arg(long)]
     no_refine: bool,
+    /// Pyramid levels of the learned extractor, comma-separated scales of the frame in (0, 1]
+    /// (default 1,0.7,0.5: `pipeline::learned::PYRAMID_SCALES`; `1` runs the frame alone).
+    #[arg(long, value_delimiter = ',')]
+    pyramid: Option<Vec<f32>>,
     /// RANSAC inlier threshold, pixels (Sampson); default 1 px, as the peer's (for learned
     /// features 1.5, 2 and 3 px were measured worse on held-out synthetic renders).
     #[arg(long)]
@@ -88,6 +92,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         config.matching.ratio = ratio;
     }
     config.matching.refine = !args.no_refine;
+    if let Some(scales) = args.pyramid {
+        config.pyramid = scales;
+    }
     config.batch_pick = BatchPick::parse(&args.batch_pick).with_context(|| {
         format!(
             "unknown --batch-pick `{}` (expected one of: {})",

@@ -6,6 +6,13 @@
 //!                                                               └─► dense map (D, H/8, W/8) ─► bilinear ────┴─► Features
 //! ```
 //!
+//! That runs once per pyramid level ([`PYRAMID_SCALES`]: the frame and two downscaled copies),
+//! and the levels' keypoints, in frame pixels, are pooled. The network's descriptor has a fixed
+//! receptive field of 1/8-resolution cells, so alone it cannot match a corner that the next frame
+//! shows twice as large, which forward motion does to everything near the camera; the coarser
+//! levels give that corner a copy at the right size (measured in `models/extractor.md`,
+//! "Session 10").
+//!
 //! Keypoint descriptors are sampled bilinearly from the dense 1/8 map with the training
 //! convention (cell `j` covers pixels `[8j, 8j+8)`, its centre `8j+3.5` is map coordinate `j`) and
 //! L2-normalised, so `matching.rs`'s `2-2·dot` distance holds. The dense map of the last frame
@@ -18,6 +25,7 @@
 
 use std::path::{Path, PathBuf};
 
+use image::imageops::FilterType;
 use image::GrayImage;
 
 use super::features::{FeatureExtractor, Features, Keypoint};
@@ -45,6 +53,16 @@ pub const SPREAD_BLOCK_PX: usize = 64;
 /// Share of the budget reserved for the spread pass (equal quota per block); the rest goes to the
 /// strongest remaining detections anywhere.
 pub const SPREAD_SHARE: f32 = 0.5;
+
+/// Pyramid levels, as scales of the frame: 1, 0.7 and 0.5 cover zooms up to 2x between frames
+/// in steps of about 1.4, the range within which one level's descriptors still match (the
+/// training warps zoom 0.6-1.7). Each level gets the share of the keypoint budget that its area
+/// has (57 / 28 / 14 %). Chosen on the held-out homographies (`training/extractor/eval.py
+/// --scales`), before any pose evaluation.
+pub const PYRAMID_SCALES: [f32; 3] = [1.0, 0.7, 0.5];
+/// A level whose shorter side would be below this many pixels is skipped (a 1/8 map of a few
+/// cells describes nothing).
+pub const MIN_LEVEL_SIDE_PX: u32 = 64;
 
 /// Refine each keypoint to the vertex of the parabola through its heatmap peak and the two
 /// neighbours, per axis (offset clamped to half a pixel); `training/extractor/eval.py` measures
@@ -79,6 +97,8 @@ struct Candidate {
 pub struct LearnedExtractor {
     model: OnnxModel,
     max_keypoints: usize,
+    /// Pyramid levels, ascending, each in (0, 1]; 1 is always among them.
+    scales: Vec<f32>,
     input: Vec<f32>,
     outputs: [OutputTensor; 2],
     row_max: Vec<f32>,
@@ -98,6 +118,7 @@ impl LearnedExtractor {
         Ok(Self {
             model: OnnxModel::open(path)?,
             max_keypoints,
+            scales: vec![1.0],
             input: Vec::new(),
             outputs: Default::default(),
             row_max: Vec::new(),
@@ -108,7 +129,24 @@ impl LearnedExtractor {
         })
     }
 
-    /// Dense 1/8 descriptor map of the last extracted frame (covers the padded frame).
+    /// Runs on these pyramid levels (scales of the frame) instead of the frame alone. Values
+    /// outside (0, 1] are an error naming them; 1 is added when missing, so the dense map always
+    /// comes from the full frame.
+    pub fn with_pyramid(mut self, scales: &[f32]) -> Result<Self, PipelineError> {
+        if let Some(bad) = scales.iter().find(|s| !(**s > 0.0 && **s <= 1.0)) {
+            return Err(PipelineError::Extraction(format!(
+                "pyramid scale {bad} is outside (0, 1] (scales given: {scales:?})"
+            )));
+        }
+        self.scales = scales.to_vec();
+        self.scales.push(1.0);
+        self.scales.sort_by(f32::total_cmp);
+        self.scales.dedup();
+        Ok(self)
+    }
+
+    /// Dense 1/8 descriptor map of the last extracted frame (covers the padded frame; the full
+    /// frame's level runs last).
     pub fn dense_map(&self) -> Option<DenseMap<'_>> {
         match self.outputs[1].shape.as_slice() {
             &[1, dim, rows, cols] if dim * rows * cols == self.outputs[1].data.len() => {
@@ -228,10 +266,9 @@ impl LearnedExtractor {
         }
     }
 
-    /// Keeps at most `max_keypoints` candidates: first an equal quota per [`SPREAD_BLOCK_PX`]
+    /// Keeps at most `budget` candidates: first an equal quota per [`SPREAD_BLOCK_PX`]
     /// block (strongest first), then the strongest of the rest; result sorted by score.
-    fn select_spread(&mut self, width: usize, height: usize) {
-        let budget = self.max_keypoints;
+    fn select_spread(&mut self, width: usize, height: usize, budget: usize) {
         self.candidates
             .sort_unstable_by(|a, b| b.score.total_cmp(&a.score));
         if self.candidates.len() <= budget {
@@ -308,28 +345,71 @@ impl FeatureExtractor for LearnedExtractor {
     }
 
     fn extract(&mut self, image: &GrayImage) -> Result<Features, PipelineError> {
-        let (pw, dim) = self.run_model(image)?;
-        let (width, height) = (image.width() as usize, image.height() as usize);
-        let heat = std::mem::take(&mut self.outputs[0].data);
-        self.non_maximum_suppression(&heat, pw, width, height);
-        self.select_spread(width, height);
-
+        check_frame_size(image, "frame given to the learned extractor")?;
+        let (width, height) = (image.width(), image.height());
         let mut features = Features {
-            width: width as u32,
-            height: height as u32,
-            keypoints: Vec::with_capacity(self.candidates.len()),
-            descriptor_dim: dim,
-            descriptors: vec![0.0; self.candidates.len() * dim],
+            width,
+            height,
+            keypoints: Vec::with_capacity(self.max_keypoints),
+            descriptor_dim: 0,
+            descriptors: Vec::new(),
             prior_map: None,
             patches: None,
         };
+        let levels = self.scales.len();
+        let area: f32 = self.scales.iter().map(|s| s * s).sum();
+        // Ascending, so the full frame runs last and its dense map is the one left readable.
+        for i in 0..levels {
+            let scale = self.scales[i];
+            let budget = (self.max_keypoints as f32 * scale * scale / area).round() as usize;
+            if scale == 1.0 {
+                self.extract_level(image, (1.0, 1.0), budget, &mut features)?;
+                continue;
+            }
+            let (lw, lh) = (
+                (width as f32 * scale).round() as u32,
+                (height as f32 * scale).round() as u32,
+            );
+            if lw.min(lh) < MIN_LEVEL_SIDE_PX {
+                continue;
+            }
+            // The triangle filter widens with the reduction, so it averages like an area filter.
+            let level = image::imageops::resize(image, lw, lh, FilterType::Triangle);
+            let step = (width as f32 / lw as f32, height as f32 / lh as f32);
+            self.extract_level(&level, step, budget, &mut features)?;
+        }
+        features.patches = Some(KeypointPatches::cut(image, &features.keypoints));
+        Ok(features)
+    }
+}
+
+impl LearnedExtractor {
+    /// Keypoints of one pyramid level, at most `budget`, appended to `features` in frame pixels:
+    /// a level pixel is `step` frame pixels, and pixel centres map onto pixel centres.
+    fn extract_level(
+        &mut self,
+        level: &GrayImage,
+        step: (f32, f32),
+        budget: usize,
+        features: &mut Features,
+    ) -> Result<(), PipelineError> {
+        let (pw, dim) = self.run_model(level)?;
+        let (width, height) = (level.width() as usize, level.height() as usize);
+        let heat = std::mem::take(&mut self.outputs[0].data);
+        self.non_maximum_suppression(&heat, pw, width, height);
+        self.select_spread(width, height, budget);
+        features.descriptor_dim = dim;
+        let start = features.descriptors.len();
+        features
+            .descriptors
+            .resize(start + self.candidates.len() * dim, 0.0);
         let Some(map) = self.dense_map() else {
             return Err(self.output_error("descriptor map vanished".into()));
         };
         for (c, out) in self
             .candidates
             .iter()
-            .zip(features.descriptors.chunks_exact_mut(dim))
+            .zip(features.descriptors[start..].chunks_exact_mut(dim))
         {
             let (mut x, mut y) = (c.x as f32, c.y as f32);
             if SUBPIXEL {
@@ -342,16 +422,16 @@ impl FeatureExtractor for LearnedExtractor {
             }
             sample_descriptor(&map, x, y, out);
             features.keypoints.push(Keypoint {
-                x,
-                y,
+                x: (x + 0.5) * step.0 - 0.5,
+                y: (y + 0.5) * step.1 - 0.5,
                 score: c.score,
-                scale: 0.0,
+                // The level's pixel size in frame pixels: 1 on the frame itself.
+                scale: step.0,
                 angle: 0.0,
             });
         }
         self.outputs[0].data = heat;
-        features.patches = Some(KeypointPatches::cut(image, &features.keypoints));
-        Ok(features)
+        Ok(())
     }
 }
 
@@ -487,6 +567,98 @@ mod tests {
             matched as f32 >= 0.8 * repeated as f32,
             "matched {matched} of {repeated}"
         );
+    }
+
+    /// Mutual-NN matches (no ratio test) whose B keypoint lies within 3 px of where `truth`
+    /// maps the A keypoint.
+    fn correct_matches(
+        fa: &Features,
+        fb: &Features,
+        truth: impl Fn(f32, f32) -> (f32, f32),
+    ) -> usize {
+        let options = crate::pipeline::matching::MatchOptions {
+            ratio: 1.0,
+            ..Default::default()
+        };
+        crate::pipeline::matching::match_mutual_nearest(fa, fb, &options)
+            .iter()
+            .filter(|m| {
+                let (ka, kb) = (fa.keypoints[m.a as usize], fb.keypoints[m.b as usize]);
+                let (x, y) = truth(ka.x, ka.y);
+                (kb.x - x).hypot(kb.y - y) < 3.0
+            })
+            .count()
+    }
+
+    #[test]
+    fn the_pyramid_matches_what_the_next_frame_shows_twice_as_large() {
+        if !runtime_or_skip() {
+            return;
+        }
+        // B is A zoomed 2x about its centre, as forward motion enlarges what is near.
+        let (w, h) = (480u32, 320u32);
+        let a = scene(w, h, 11);
+        let (cx, cy) = (w as f32 / 2.0, h as f32 / 2.0);
+        let b = GrayImage::from_fn(w, h, |x, y| {
+            let (sx, sy) = (cx + (x as f32 - cx) / 2.0, cy + (y as f32 - cy) / 2.0);
+            *a.get_pixel(sx as u32, sy as u32)
+        });
+        let truth = |x: f32, y: f32| (cx + (x - cx) * 2.0, cy + (y - cy) * 2.0);
+        let single = {
+            let mut ex = LearnedExtractor::new(600).unwrap();
+            let (fa, fb) = (ex.extract(&a).unwrap(), ex.extract(&b).unwrap());
+            correct_matches(&fa, &fb, truth)
+        };
+        let mut ex = LearnedExtractor::new(600)
+            .unwrap()
+            .with_pyramid(&PYRAMID_SCALES)
+            .unwrap();
+        let (fa, fb) = (ex.extract(&a).unwrap(), ex.extract(&b).unwrap());
+        let pyramid = correct_matches(&fa, &fb, truth);
+        // The frame's level alone must compare 8x8-cell descriptors across a 2x size change; the
+        // 0.5 level of B sees A's corners at A's size.
+        assert!(
+            pyramid >= 20 && pyramid >= 2 * single,
+            "pyramid {pyramid}, single level {single}"
+        );
+        for f in [&fa, &fb] {
+            assert!(f.len() <= 600, "{} keypoints", f.len());
+            assert_eq!(f.descriptors.len(), f.len() * f.descriptor_dim);
+            assert!(f.keypoints.iter().all(|k| k.x >= 0.0
+                && k.x <= (w - 1) as f32
+                && k.y >= 0.0
+                && k.y <= (h - 1) as f32));
+            // Every level contributes, and the dense map is the full frame's.
+            for step in [1.0, 1.0 / 0.7, 2.0] {
+                assert!(
+                    f.keypoints.iter().any(|k| (k.scale - step).abs() < 0.02),
+                    "no keypoint from the level of step {step}"
+                );
+            }
+        }
+        let map = ex.dense_map().unwrap();
+        assert_eq!(
+            (map.rows, map.cols),
+            (h as usize / CELL_PX, w as usize / CELL_PX)
+        );
+    }
+
+    #[test]
+    fn pyramid_scales_outside_the_unit_interval_are_an_error_naming_them() {
+        if !runtime_or_skip() {
+            return;
+        }
+        for bad in [0.0, -0.5, 1.5, f32::NAN] {
+            let err = LearnedExtractor::new(10)
+                .unwrap()
+                .with_pyramid(&[1.0, bad])
+                .err()
+                .expect("must fail");
+            assert!(
+                err.to_string().contains(&format!("pyramid scale {bad}")),
+                "{err}"
+            );
+        }
     }
 
     #[test]

@@ -263,6 +263,9 @@ pub struct PipelineConfig {
     pub mode: Mode,
     pub features: FeatureKind,
     pub max_keypoints: usize,
+    /// Pyramid levels of the learned extractor, as scales of the frame
+    /// ([`learned::PYRAMID_SCALES`]; `[1.0]` runs the frame alone). SIFT builds its own.
+    pub pyramid: Vec<f32>,
     pub matcher: MatcherKind,
     pub matching: MatchOptions,
     pub ransac: RansacOptions,
@@ -282,6 +285,7 @@ impl Default for PipelineConfig {
             mode: Mode::Ransac,
             features: FeatureKind::Sift,
             max_keypoints: DEFAULT_MAX_KEYPOINTS,
+            pyramid: learned::PYRAMID_SCALES.to_vec(),
             matcher: MatcherKind::Mnn,
             matching: MatchOptions::default(),
             ransac: RansacOptions::default(),
@@ -388,7 +392,7 @@ impl Pipeline {
             });
         }
         let extractor = match config.mode.needs_keypoints() {
-            true => Some(new_extractor(config.features, config.max_keypoints)?),
+            true => Some(new_extractor(&config)?),
             false => None,
         };
         let matcher = match (config.mode.needs_keypoints(), config.matcher) {
@@ -505,19 +509,18 @@ impl Pipeline {
     }
 }
 
-fn new_extractor(
-    kind: FeatureKind,
-    max_keypoints: usize,
-) -> Result<Box<dyn FeatureExtractor>, PipelineError> {
-    match kind {
+fn new_extractor(config: &PipelineConfig) -> Result<Box<dyn FeatureExtractor>, PipelineError> {
+    match config.features {
         FeatureKind::Sift => {
             let options = sift::SiftOptions {
-                max_keypoints,
+                max_keypoints: config.max_keypoints,
                 ..Default::default()
             };
             Ok(Box::new(sift::SiftExtractor::new(options)?))
         }
-        FeatureKind::Learned => Ok(Box::new(learned::LearnedExtractor::new(max_keypoints)?)),
+        FeatureKind::Learned => Ok(Box::new(
+            learned::LearnedExtractor::new(config.max_keypoints)?.with_pyramid(&config.pyramid)?,
+        )),
     }
 }
 
@@ -555,5 +558,7 @@ mod tests {
             crate::geometry::ransac::LEARNED_GATE_MIN_PARALLAX_THRESHOLDS
         );
         assert_eq!(guided.ransac.gate_min_parallax_thresholds, 0.0);
+        // Service jobs on learned features run the extractor's pyramid.
+        assert_eq!(learned.pyramid, learned::PYRAMID_SCALES);
     }
 }

@@ -82,10 +82,14 @@ def load_frames(frames_dir: str, split: str) -> list:
     return [f for f in frames if f is not None]
 
 
-def random_homography(rng, h: int, w: int) -> np.ndarray:
-    """Scale (forward-motion-like zoom), rotation, perspective and shift about a random centre."""
+SCALE_RANGE = (0.6, 1.7)
+
+
+def random_homography(rng, h: int, w: int, scale_range=SCALE_RANGE) -> np.ndarray:
+    """Scale (forward-motion-like zoom, log-uniform in `scale_range`), rotation, perspective and
+    shift about a random centre."""
     cx, cy = rng.uniform(0.3, 0.7) * w, rng.uniform(0.3, 0.7) * h
-    s = float(np.exp(rng.uniform(np.log(0.6), np.log(1.7))))
+    s = float(np.exp(rng.uniform(np.log(scale_range[0]), np.log(scale_range[1]))))
     a = np.radians(rng.uniform(-15, 15))
     c, si = np.cos(a), np.sin(a)
     T = np.array([[1, 0, cx], [0, 1, cy], [0, 0, 1]], np.float64)

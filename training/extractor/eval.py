@@ -21,7 +21,7 @@ import json
 import cv2
 import numpy as np
 
-from .data import degrade, load_frames, random_homography, warp_points
+from .data import SCALE_RANGE, degrade, load_frames, random_homography, warp_points
 from .infer import MIN_SCORE, NMS_RADIUS, mutual_nn
 
 MAX_SIDE = 640
@@ -30,8 +30,9 @@ BORDER_PX = 4
 
 
 class OnnxExtractor:
-    def __init__(self, path, max_kp, threads, subpixel=False):
+    def __init__(self, path, max_kp, threads, subpixel=False, scales=(1.0,)):
         self.subpixel = subpixel
+        self.scales = scales
         import onnxruntime as ort
 
         so = ort.SessionOptions()
@@ -40,6 +41,22 @@ class OnnxExtractor:
         self.max_kp = max_kp
 
     def __call__(self, img):
+        """Keypoints and descriptors of every pyramid level in `scales`, positions in `img`'s
+        pixels; each level gets the share of the budget that its area has."""
+        if self.scales == (1.0,):
+            return self.single(img, self.max_kp)
+        areas = np.array(self.scales) ** 2
+        pts, desc = [], []
+        h, w = img.shape
+        for s, share in zip(self.scales, areas / areas.sum()):
+            ws, hs = max(8, int(round(w * s))), max(8, int(round(h * s)))
+            level = img if s == 1.0 else cv2.resize(img, (ws, hs), interpolation=cv2.INTER_AREA)
+            p, d = self.single(level, int(round(self.max_kp * share)))
+            pts.append((p + 0.5) * np.array([w / ws, h / hs]) - 0.5)
+            desc.append(d)
+        return np.concatenate(pts), np.concatenate(desc)
+
+    def single(self, img, max_kp):
         h, w = img.shape
         x = np.pad(img, ((0, (-h) % 8), (0, (-w) % 8)), mode="edge").astype(np.float32)[None, None] / 255.0
         heat, desc = self.sess.run(None, {"image": x})
@@ -49,7 +66,7 @@ class OnnxExtractor:
         keep = (heat >= peak) & (heat > MIN_SCORE)
         keep[:BORDER_PX], keep[-BORDER_PX:], keep[:, :BORDER_PX], keep[:, -BORDER_PX:] = False, False, False, False
         ys, xs = np.nonzero(keep)
-        order = np.argsort(-heat[ys, xs])[: self.max_kp]
+        order = np.argsort(-heat[ys, xs])[:max_kp]
         pts = np.stack([xs[order], ys[order]], 1).astype(np.float64)
         if self.subpixel:
             pts = refine_subpixel(heat, pts)
@@ -123,8 +140,9 @@ def ncc_refine(img_a, img_b, pa, pb, half, search):
     return out
 
 
-def score(pts_a, da, pts_b, db, H, shape_b, refine=None):
-    """`refine(pa, pb)` (optional) re-localises the matched B positions before they are scored."""
+def score(pts_a, da, pts_b, db, H, shape_b, refine=None, ratio=1.0):
+    """`refine(pa, pb)` (optional) re-localises the matched B positions before they are scored;
+    `ratio` < 1 adds Lowe's ratio test on descriptor distances (as src/pipeline/matching.rs)."""
     h, w = shape_b
     res = {}
     if len(pts_a) == 0 or len(pts_b) == 0:
@@ -133,7 +151,7 @@ def score(pts_a, da, pts_b, db, H, shape_b, refine=None):
     inside = (wa[:, 0] >= 0) & (wa[:, 0] < w) & (wa[:, 1] >= 0) & (wa[:, 1] < h)
     dist = np.linalg.norm(wa[inside, None] - pts_b[None], axis=2)
     res["rep3"] = float((dist.min(1) < 3).mean()) if inside.any() else 0.0
-    m = mutual_nn(da, db)
+    m = mutual_nn(da, db, ratio)
     matched_b = pts_b[m[:, 1]] if refine is None else refine(pts_a[m[:, 0]], pts_b[m[:, 1]])
     err = np.linalg.norm(wa[m[:, 0]] - matched_b, axis=1)
     for t in THRESHOLDS:
@@ -154,11 +172,17 @@ def main():
     ap.add_argument("--variants", default="clean,degraded")
     ap.add_argument("--ncc-half", type=int, default=3)
     ap.add_argument("--ncc-search", type=int, default=3)
+    ap.add_argument("--zoom", type=float, nargs=2, metavar=("LO", "HI"), default=SCALE_RANGE,
+                    help="scale range of the warps (default: the training range); e.g. 1.7 3 for "
+                         "the zoom of a long forward step")
+    ap.add_argument("--scales", default="1", help="pyramid levels of the learned extractor, e.g. 1,0.5")
+    ap.add_argument("--ratio", type=float, default=1.0, help="ratio test after mutual NN (1 = none)")
     args = ap.parse_args()
+    scales = tuple(float(v) for v in args.scales.split(","))
     frames = load_frames(args.frames_dir, "val")
     methods = {
-        "learned": OnnxExtractor(args.onnx, args.max_kp, args.threads),
-        "learned_subpixel": OnnxExtractor(args.onnx, args.max_kp, args.threads, subpixel=True),
+        "learned": OnnxExtractor(args.onnx, args.max_kp, args.threads, scales=scales),
+        "learned_subpixel": OnnxExtractor(args.onnx, args.max_kp, args.threads, subpixel=True, scales=scales),
         "opencv_sift": SiftExtractor(args.max_kp),
     }
     refined = {"learned_ncc": "learned_subpixel"}  # same keypoints, matches re-localised
@@ -170,7 +194,7 @@ def main():
             img = frames[int(rng.integers(len(frames)))]
             f = MAX_SIDE / max(img.shape)
             a = cv2.resize(img, (int(img.shape[1] * f) // 8 * 8, int(img.shape[0] * f) // 8 * 8), interpolation=cv2.INTER_AREA)
-            H = random_homography(rng, *a.shape)
+            H = random_homography(rng, *a.shape, scale_range=tuple(args.zoom))
             b = cv2.warpPerspective(a, H, (a.shape[1], a.shape[0]))
             if variant == "degraded":
                 a_in, b_in = degrade(rng, a), degrade(rng, b)
@@ -179,13 +203,14 @@ def main():
             for name, ex in methods.items():
                 pa, da = ex(a_in)
                 pb, db = ex(b_in)
-                acc[name].append(score(pa, da, pb, db, H, b.shape))
+                acc[name].append(score(pa, da, pb, db, H, b.shape, ratio=args.ratio))
                 for ref_name in [r for r, src in refined.items() if src == name]:
                     refine = lambda p, q: ncc_refine(a_in, b_in, p, q, args.ncc_half, args.ncc_search)
-                    acc[ref_name].append(score(pa, da, pb, db, H, b.shape, refine))
+                    acc[ref_name].append(score(pa, da, pb, db, H, b.shape, refine, args.ratio))
         out[variant] = {m: {k: round(float(np.mean([r[k] for r in v])), 4) for k in v[0]} for m, v in acc.items()}
     print(json.dumps({"pairs": args.pairs, "max_kp": args.max_kp, "seed": args.seed,
-                      "ncc": [args.ncc_half, args.ncc_search], **out}, indent=1))
+                      "ncc": [args.ncc_half, args.ncc_search],
+                      "zoom": list(args.zoom), "scales": list(scales), "ratio": args.ratio, **out}, indent=1))
 
 
 if __name__ == "__main__":

@@ -33,10 +33,17 @@ def extract(net, img: np.ndarray, max_kp: int = 1000):
     return pts.numpy(), scores[order].numpy(), d.numpy()
 
 
-def mutual_nn(da: np.ndarray, db: np.ndarray):
+def mutual_nn(da: np.ndarray, db: np.ndarray, ratio: float = 1.0):
+    """Mutual nearest neighbours of unit descriptors; with `ratio` < 1 also Lowe's test on
+    distances, d1 < ratio * d2 (as src/pipeline/matching.rs)."""
     if len(da) == 0 or len(db) == 0:
         return np.zeros((0, 2), int)
     s = da @ db.T
     ab, ba = s.argmax(1), s.argmax(0)
-    i = np.nonzero(ba[ab] == np.arange(len(da)))[0]
+    keep = ba[ab] == np.arange(len(da))
+    if ratio < 1.0 and len(db) > 1:
+        top2 = -np.sort(-s, axis=1)[:, :2]
+        d = np.sqrt(np.maximum(2.0 - 2.0 * top2, 0.0))
+        keep &= d[:, 0] < ratio * d[:, 1]
+    i = np.nonzero(keep)[0]
     return np.stack([i, ab[i]], axis=1)
