@@ -93,6 +93,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     config.matching.refine = !args.no_refine;
     if let Some(scales) = args.pyramid {
+        if let Some(bad) = scales.iter().find(|s| !(**s > 0.0 && **s <= 1.0)) {
+            anyhow::bail!("--pyramid scales must be in (0, 1], got {bad}");
+        }
         config.pyramid = scales;
     }
     config.batch_pick = BatchPick::parse(&args.batch_pick).with_context(|| {

@@ -20,14 +20,14 @@
 //!
 //! Each keypoint also gets its pixel patch (`refine.rs`) for match re-localisation.
 //!
-//! Uses `onnx` (the only module that imports `ort`) and `features`; one instance per compute
-//! thread, as the pipeline owns one extractor per thread.
+//! Uses `onnx` (the only module that imports `ort`), `downscale` (the levels) and `features`;
+//! one instance per compute thread, as the pipeline owns one extractor per thread.
 
 use std::path::{Path, PathBuf};
 
-use image::imageops::FilterType;
 use image::GrayImage;
 
+use super::downscale::AreaDownscaler;
 use super::features::{FeatureExtractor, Features, Keypoint};
 use super::image_io::check_frame_size;
 use super::onnx::{model_path, OnnxModel, OutputTensor};
@@ -99,6 +99,9 @@ pub struct LearnedExtractor {
     max_keypoints: usize,
     /// Pyramid levels, ascending, each in (0, 1]; 1 is always among them.
     scales: Vec<f32>,
+    downscaler: AreaDownscaler,
+    /// The current pyramid level's pixels (a buffer kept between frames).
+    level: GrayImage,
     input: Vec<f32>,
     outputs: [OutputTensor; 2],
     row_max: Vec<f32>,
@@ -119,6 +122,8 @@ impl LearnedExtractor {
             model: OnnxModel::open(path)?,
             max_keypoints,
             scales: vec![1.0],
+            downscaler: AreaDownscaler::default(),
+            level: GrayImage::new(0, 0),
             input: Vec::new(),
             outputs: Default::default(),
             row_max: Vec::new(),
@@ -373,10 +378,11 @@ impl FeatureExtractor for LearnedExtractor {
             if lw.min(lh) < MIN_LEVEL_SIDE_PX {
                 continue;
             }
-            // The triangle filter widens with the reduction, so it averages like an area filter.
-            let level = image::imageops::resize(image, lw, lh, FilterType::Triangle);
+            let buffer = std::mem::replace(&mut self.level, GrayImage::new(0, 0));
+            let level = self.downscaler.downscale(image, lw, lh, buffer);
             let step = (width as f32 / lw as f32, height as f32 / lh as f32);
             self.extract_level(&level, step, budget, &mut features)?;
+            self.level = level;
         }
         features.patches = Some(KeypointPatches::cut(image, &features.keypoints));
         Ok(features)

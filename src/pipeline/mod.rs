@@ -14,6 +14,7 @@
 
 pub mod correlation;
 pub mod decode;
+pub mod downscale;
 pub mod estimate;
 pub mod features;
 pub mod image_io;

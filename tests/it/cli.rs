@@ -60,6 +60,15 @@ fn eval_refuses_a_ratio_outside_zero_to_one() {
 }
 
 #[test]
+fn eval_refuses_pyramid_scales_outside_zero_to_one() {
+    assert_eval_refuses(
+        "--pyramid",
+        &["0", "1,1.5", "1,NaN", "1,-0.5"],
+        "--pyramid scales must be in (0, 1]",
+    );
+}
+
+#[test]
 fn eval_refuses_a_non_positive_ransac_threshold() {
     assert_eval_refuses(
         "--ransac-threshold",

@@ -9,6 +9,10 @@ data.degrade at full strength. Per method, with the same keypoint budget:
   repeatability@3px: keypoints of A whose warp lands in B with a keypoint of B within 3 px;
   MMA@1/3/5px: mutual-nearest-neighbour descriptor matches whose warped error is below t;
   correct@3px: number of such matches per pair (mean).
+`--scales` are the learned extractor's pyramid levels (default 1,0.7,0.5, as
+src/pipeline/learned.rs PYRAMID_SCALES: each level area-downscaled, its share of the budget by
+area, keypoints pooled in frame pixels); `--zoom LO HI` replaces the warps' scale range (1.7 3:
+the zoom of a long forward step); `--ratio` adds Lowe's test after mutual NN.
 `learned_ncc` is `learned_subpixel` with each match's B position re-localised by normalised
 cross-correlation (`ncc_refine`, as src/pipeline/refine.rs does); `--ncc-half H --ncc-search S`
 sets its template half-size and search range (the Rust defaults, 3 and 3, were chosen with this
@@ -49,7 +53,7 @@ class OnnxExtractor:
         pts, desc = [], []
         h, w = img.shape
         for s, share in zip(self.scales, areas / areas.sum()):
-            ws, hs = max(8, int(round(w * s))), max(8, int(round(h * s)))
+            ws, hs = int(np.floor(w * s + 0.5)), int(np.floor(h * s + 0.5))  # Rust's f32::round
             level = img if s == 1.0 else cv2.resize(img, (ws, hs), interpolation=cv2.INTER_AREA)
             p, d = self.single(level, int(round(self.max_kp * share)))
             pts.append((p + 0.5) * np.array([w / ws, h / hs]) - 0.5)
@@ -175,7 +179,8 @@ def main():
     ap.add_argument("--zoom", type=float, nargs=2, metavar=("LO", "HI"), default=SCALE_RANGE,
                     help="scale range of the warps (default: the training range); e.g. 1.7 3 for "
                          "the zoom of a long forward step")
-    ap.add_argument("--scales", default="1", help="pyramid levels of the learned extractor, e.g. 1,0.5")
+    ap.add_argument("--scales", default="1,0.7,0.5",
+                    help="pyramid levels of the learned extractor (default: Rust's PYRAMID_SCALES; 1 = the frame alone)")
     ap.add_argument("--ratio", type=float, default=1.0, help="ratio test after mutual NN (1 = none)")
     args = ap.parse_args()
     scales = tuple(float(v) for v in args.scales.split(","))
