@@ -5,9 +5,9 @@
 //!
 //! Separable: a horizontal pass into an f32 scratch of `src_h x dst_w`, then a vertical pass.
 //! Every output index has a few taps (input index, weight) computed once per call; for a
-//! reduction by `f` there are at most `ceil(f) + 1`. Why not `image::imageops::resize`: its
-//! triangle filter took 24 ms per KITTI frame for the two levels (measured, release build), this
-//! takes about a tenth of that, and it allocates nothing once the buffers have grown.
+//! reduction by `f` there are at most `ceil(f) + 1`. Why not `image::imageops::resize`: for the
+//! two levels of a KITTI frame its triangle filter takes 13.4 ms and this 2.9 ms (`cargo bench
+//! --bench downscale`, one sitting), and this allocates nothing once the buffers have grown.
 
 use image::GrayImage;
 
