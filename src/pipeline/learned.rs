@@ -363,11 +363,14 @@ impl FeatureExtractor for LearnedExtractor {
         };
         let levels = self.scales.len();
         let area: f32 = self.scales.iter().map(|s| s * s).sum();
-        // Ascending, so the full frame runs last and its dense map is the one left readable.
+        // Ascending, so the full frame runs last and its dense map is the one left readable; its
+        // budget is the rest of the total, so the shares never add up to more and a skipped
+        // level's share is not lost.
+        let mut assigned = 0;
         for i in 0..levels {
             let scale = self.scales[i];
-            let budget = (self.max_keypoints as f32 * scale * scale / area).round() as usize;
             if scale == 1.0 {
+                let budget = self.max_keypoints.saturating_sub(assigned);
                 self.extract_level(image, (1.0, 1.0), budget, &mut features)?;
                 continue;
             }
@@ -376,8 +379,10 @@ impl FeatureExtractor for LearnedExtractor {
                 (height as f32 * scale).round() as u32,
             );
             if lw.min(lh) < MIN_LEVEL_SIDE_PX {
-                continue;
+                continue; // its share goes to the frame
             }
+            let budget = (self.max_keypoints as f32 * scale * scale / area).round() as usize;
+            assigned += budget;
             let buffer = std::mem::replace(&mut self.level, GrayImage::new(0, 0));
             let level = self.downscaler.downscale(image, lw, lh, buffer);
             let step = (width as f32 / lw as f32, height as f32 / lh as f32);
@@ -647,6 +652,24 @@ mod tests {
             (map.rows, map.cols),
             (h as usize / CELL_PX, w as usize / CELL_PX)
         );
+    }
+
+    #[test]
+    fn a_small_frame_skips_the_levels_that_would_be_too_small() {
+        if !runtime_or_skip() {
+            return;
+        }
+        // 0.7 x 80 = 56 px < MIN_LEVEL_SIDE_PX: only the frame runs, with the whole budget.
+        let img = scene(200, 80, 5);
+        let mut ex = LearnedExtractor::new(300)
+            .unwrap()
+            .with_pyramid(&PYRAMID_SCALES)
+            .unwrap();
+        let pyramid = ex.extract(&img).unwrap();
+        let alone = LearnedExtractor::new(300).unwrap().extract(&img).unwrap();
+        assert!(pyramid.keypoints.iter().all(|k| k.scale == 1.0));
+        assert_eq!(pyramid.len(), alone.len());
+        assert_eq!(pyramid.descriptors, alone.descriptors);
     }
 
     #[test]
