@@ -93,7 +93,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     config.matching.refine = !args.no_refine;
     if let Some(scales) = args.pyramid {
-        if let Some(bad) = scales.iter().find(|s| !(**s > 0.0 && **s <= 1.0)) {
+        if let Some(bad) = crate::pipeline::learned::invalid_pyramid_scale(&scales) {
             anyhow::bail!("--pyramid scales must be in (0, 1], got {bad}");
         }
         config.pyramid = scales;

@@ -138,7 +138,7 @@ impl LearnedExtractor {
     /// outside (0, 1] are an error naming them; 1 is added when missing, so the dense map always
     /// comes from the full frame.
     pub fn with_pyramid(mut self, scales: &[f32]) -> Result<Self, PipelineError> {
-        if let Some(bad) = scales.iter().find(|s| !(**s > 0.0 && **s <= 1.0)) {
+        if let Some(bad) = invalid_pyramid_scale(scales) {
             return Err(PipelineError::Extraction(format!(
                 "pyramid scale {bad} is outside (0, 1] (scales given: {scales:?})"
             )));
@@ -311,6 +311,12 @@ impl LearnedExtractor {
             chosen[i - 1]
         });
     }
+}
+
+/// The first pyramid scale outside (0, 1], if any (NaN included): the one check of
+/// [`LearnedExtractor::with_pyramid`] and of `eval --pyramid`.
+pub fn invalid_pyramid_scale(scales: &[f32]) -> Option<f32> {
+    scales.iter().copied().find(|s| !(*s > 0.0 && *s <= 1.0))
 }
 
 /// Sub-pixel offset of a peak from its value `c` and its neighbours `lo`, `hi` along one axis.
